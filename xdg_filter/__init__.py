@@ -1,0 +1,26 @@
+"""xdg-filter: remove doppelganger pairs from a COLMAP match graph before mapping.
+
+The public API: :func:`filter_database` (one filter run), :func:`undo`, the scorers, and
+(with torch) ``XDGClassifier``.
+"""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+from xdg_filter.colmap.edit import RemoveMode  # noqa: E402
+from xdg_filter.pipeline import FilterOptions, undo  # noqa: E402
+from xdg_filter.pipeline import run as filter_database  # noqa: E402
+from xdg_filter.scorers import FileScorer, PairScores, Scorer, ScoringInputs  # noqa: E402
+
+__all__ = [
+    "FilterOptions",
+    "RemoveMode",
+    "filter_database",
+    "undo",
+    "FileScorer",
+    "PairScores",
+    "Scorer",
+    "ScoringInputs",
+    "__version__",
+]

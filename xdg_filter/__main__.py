@@ -1,0 +1,5 @@
+"""``python -m xdg_filter`` (also what torchrun launches)."""
+
+from xdg_filter.cli import main
+
+main()

@@ -1,0 +1,290 @@
+"""The command line: parse options, call the pipeline, print. Nothing else lives here."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from xdg_filter import __version__
+from xdg_filter.colmap.edit import RemoveMode
+from xdg_filter.colmap.mapping import MAPPERS
+from xdg_filter.errors import ExitCode, XdgFilterError
+from xdg_filter.pipeline import DEFAULT_MIN_INLIERS, DEFAULT_THRESHOLD, FilterOptions, run, undo
+from xdg_filter.scorers import SCORER_NAMES, ScorerOptions, make_scorer
+
+FILTER_HELP = f"""Remove doppelganger pairs from a COLMAP database before mapping.
+
+\b
+  xdg-filter database.db --images images/              score, neutralise, summary
+  xdg-filter database.db --images images/ --then-map   ... then map and report models
+  xdg-filter database.db --images images/ --dry-run    score and report, change nothing
+  xdg-filter database.db --undo                        restore the pairs of the last run
+  xdg-filter demo                                      the built-in demo scene, end to end
+
+Candidates are verified pairs with at least --min-inliers inliers. A candidate is removed iff
+its p(match) < --threshold (default {DEFAULT_THRESHOLD}): a HIGHER threshold removes MORE pairs.
+Before the database changes, every row that will change is written to an undo log beside it
+(DATABASE.xdg-undo.sqlite); the edit itself is atomic.
+
+The summary goes to stderr; --json prints one JSON object on stdout. Exit codes: 0 done,
+2 bad usage, 3 database missing, 4 not SQLite, 5 not a COLMAP database, 6 database locked,
+7 read-only, 8 image problem, 9 score file problem, 10 undo refused, 11 weights, 12 mapper
+failed, 130 interrupted (nothing is edited before the atomic edit step).
+
+Other commands: demo, weights (run `xdg-filter COMMAND --help`).
+"""
+
+
+class FilterGroup(click.Group):
+    """``xdg-filter DATABASE ...`` runs the filter; ``xdg-filter demo ...`` a subcommand."""
+
+    def parse_args(self, ctx, args):
+        if args and args[0] not in self.commands and args[0] not in ("--help", "-h", "--version"):
+            args = ["filter", *args]
+        return super().parse_args(ctx, args)
+
+    def format_help(self, ctx, formatter):
+        self.commands["filter"].format_help(ctx, formatter)
+
+
+def fail(err: XdgFilterError) -> None:
+    click.echo(f"xdg-filter: error: {err}", err=True)
+    sys.exit(int(err.code))
+
+
+@click.group(cls=FilterGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="xdg-filter")
+def main() -> None:
+    pass
+
+
+@main.command("filter", help=FILTER_HELP, context_settings={"max_content_width": 100})
+@click.argument("database", type=click.Path(path_type=Path))
+@click.option(
+    "--images",
+    type=click.Path(path_type=Path),
+    help="The image folder of the database (COLMAP's --image_path); the XDG scorer reads the images.",
+)
+@click.option(
+    "--scorer",
+    type=click.Choice(SCORER_NAMES),
+    default="auto",
+    show_default=True,
+    help="auto: --scores files when given, else XDG when its weights are found.",
+)
+@click.option(
+    "--scores",
+    "scores",
+    multiple=True,
+    type=click.Path(path_type=Path),
+    help="Apply scores computed elsewhere (TSV: image1 image2 p_match [inliers pair_id]). Repeatable; implies --scorer file.",
+)
+@click.option(
+    "--threshold",
+    "-t",
+    type=click.FloatRange(0, 1),
+    default=DEFAULT_THRESHOLD,
+    show_default=True,
+    help="Remove a pair iff p(match) < THRESHOLD. Higher removes more.",
+)
+@click.option(
+    "--min-inliers",
+    type=click.IntRange(1),
+    default=DEFAULT_MIN_INLIERS,
+    show_default=True,
+    help="Pairs with fewer verified inliers are counted, left untouched and never scored (the mapper's min_num_matches).",
+)
+@click.option(
+    "--remove-mode",
+    type=click.Choice([m.value for m in RemoveMode]),
+    default="tombstone",
+    show_default=True,
+    help="tombstone: empty the pair's two-view geometry (DEGENERATE, 0 inliers) and keep its matches, so neither mapper uses it and a re-run COLMAP matcher does not bring it back. delete: delete the two_view_geometries row, as the Doppelgangers tools do (a re-run matcher restores it).",
+)
+@click.option(
+    "--delete-matches",
+    is_flag=True,
+    help="With --remove-mode delete: also delete the raw matches rows.",
+)
+@click.option(
+    "--dry-run", is_flag=True, help="Score and report; the database file stays byte-identical."
+)
+@click.option(
+    "--undo",
+    "do_undo",
+    is_flag=True,
+    help="Restore the pairs removed by the latest run on DATABASE, byte for byte. Runs stack: repeat to undo earlier runs.",
+)
+@click.option(
+    "--force", is_flag=True, help="With --undo: restore even pairs that changed after that run."
+)
+@click.option(
+    "--scores-out",
+    type=click.Path(path_type=Path),
+    help="Write every scored pair as TSV (image1 image2 p_match inliers pair_id).",
+)
+@click.option(
+    "--pairs-out",
+    metavar="PREFIX",
+    help="Write PREFIX.kept.txt and PREFIX.removed.txt, one 'name0 name1' line per candidate (hloc / colmap matches_importer format).",
+)
+@click.option(
+    "--then-map",
+    is_flag=True,
+    help="Then map the filtered database with pycolmap and report the models.",
+)
+@click.option(
+    "--output",
+    type=click.Path(path_type=Path),
+    help="Where --then-map writes models (OUTPUT/0, OUTPUT/1, ...). Default: sparse-xdg/ next to the database.",
+)
+@click.option(
+    "--mapper",
+    type=click.Choice(MAPPERS),
+    default="incremental",
+    show_default=True,
+    help="incremental: pycolmap.incremental_mapping; global: pycolmap.global_mapping (GLOMAP).",
+)
+@click.option(
+    "--compare",
+    is_flag=True,
+    help="With --then-map: also map the unfiltered graph (on a temporary copy) and show both.",
+)
+@click.option(
+    "--num-threads", type=int, default=-1, show_default=True, help="Mapper threads (-1: all cores)."
+)
+@click.option(
+    "--seed",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Mapper random seed, for reproducible models.",
+)
+@click.option(
+    "--weights",
+    type=click.Path(path_type=Path),
+    help="XDG checkpoint (xdg.pth). Default: $XDG_FILTER_WEIGHTS, then ~/.cache/xdg-filter/xdg.pth.",
+)
+@click.option(
+    "--device", default="auto", show_default=True, help="XDG device: auto, cpu, cuda, cuda:N."
+)
+@click.option(
+    "--batch-size", type=click.IntRange(1), help="XDG pairs per forward pass (default: automatic)."
+)
+@click.option(
+    "--resolution",
+    type=click.IntRange(14),
+    default=560,
+    show_default=True,
+    help="XDG input size (square, a multiple of 14).",
+)
+@click.option(
+    "--skip-unreadable",
+    is_flag=True,
+    help="Keep pairs whose images cannot be read (listed in the report) instead of stopping.",
+)
+@click.option(
+    "--lock-timeout",
+    type=click.FloatRange(0),
+    default=5.0,
+    show_default=True,
+    help="Seconds to wait for another process's write lock.",
+)
+@click.option(
+    "--json", "as_json", is_flag=True, help="Print the report as one JSON object on stdout."
+)
+@click.option("--verbose", "-v", is_flag=True, help="Show COLMAP's own log lines.")
+@click.option(
+    "--quiet", "-q", is_flag=True, help="No summary on stderr (errors and warnings still print)."
+)
+def filter_command(database, **kw) -> None:
+    quiet, as_json = kw.pop("quiet"), kw.pop("as_json")
+    try:
+        if kw["do_undo"]:
+            result = undo(database, force=kw["force"], lock_timeout=kw["lock_timeout"])
+            payload = {
+                "database": str(database),
+                "undone_run": result.run_id,
+                "pairs_restored": result.pairs,
+                "remove_mode": result.remove_mode,
+                "runs_left": result.runs_left,
+                "undo_log": str(result.undo_log),
+            }
+            if not quiet:
+                click.echo(
+                    f"xdg-filter: restored {result.pairs} pair(s) of run {result.run_id} "
+                    f"({result.remove_mode}) in {database}; {result.runs_left} earlier run(s) "
+                    "left to undo",
+                    err=True,
+                )
+            if as_json:
+                click.echo(json.dumps(payload, indent=2))
+            return
+        options = FilterOptions(
+            database=database,
+            images=kw["images"],
+            threshold=kw["threshold"],
+            min_inliers=kw["min_inliers"],
+            remove_mode=kw["remove_mode"],
+            delete_matches=kw["delete_matches"],
+            dry_run=kw["dry_run"],
+            scores_out=kw["scores_out"],
+            pairs_out=kw["pairs_out"],
+            then_map=kw["then_map"],
+            output=kw["output"],
+            mapper=kw["mapper"],
+            compare=kw["compare"],
+            num_threads=kw["num_threads"],
+            seed=kw["seed"],
+            verbose=kw["verbose"],
+            lock_timeout=kw["lock_timeout"],
+        )
+        scorer_options = ScorerOptions(
+            scores=kw["scores"],
+            weights=kw["weights"],
+            device=kw["device"],
+            batch_size=kw["batch_size"],
+            resolution=kw["resolution"],
+            skip_unreadable=kw["skip_unreadable"],
+        )
+        check_usage(kw)
+        report = run(
+            options,
+            lambda: make_scorer(kw["scorer"], scorer_options),
+            progress=(lambda m: None)
+            if quiet
+            else (lambda m: click.echo(f"xdg-filter: {m}", err=True)),
+        )
+    except XdgFilterError as err:
+        fail(err)
+    except KeyboardInterrupt:
+        click.echo("xdg-filter: interrupted; the database was not edited", err=True)
+        sys.exit(int(ExitCode.INTERRUPTED))
+    if not quiet:
+        click.echo(report.summary(), err=True)
+    elif report.warnings:
+        for warning in report.warnings:
+            click.echo(f"xdg-filter: warning: {warning}", err=True)
+    if as_json:
+        click.echo(json.dumps(report.to_json(), indent=2))
+
+
+def check_usage(kw: dict) -> None:
+    def usage(message: str) -> None:
+        raise click.UsageError(message)
+
+    if kw["delete_matches"] and kw["remove_mode"] != "delete":
+        usage("--delete-matches needs --remove-mode delete")
+    if kw["compare"] and not kw["then_map"]:
+        usage("--compare needs --then-map")
+    if kw["force"] and not kw["do_undo"]:
+        usage("--force only applies to --undo")
+    if kw["resolution"] % 14:
+        usage(f"--resolution must be a multiple of 14 (the ViT patch size), got {kw['resolution']}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,278 @@
+"""The COLMAP database: open, validate, list candidate pairs.
+
+This module and :mod:`xdg_filter.colmap.edit` are the only places that touch SQLite. They use
+Python's ``sqlite3`` rather than ``pycolmap.Database`` because the undo log must restore rows
+byte for byte (blobs, NULLs and all) and an edit must be able to roll back; pycolmap's
+``DatabaseTransaction`` always commits. pycolmap links its own SQLite, and the two copies do
+not see each other's locks inside one process (writes were silently lost; notes §1.6), so no
+``pycolmap.Database`` handle may be open in this process while a connection from here is.
+"""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+from dataclasses import dataclass
+from pathlib import Path
+
+from xdg_filter.errors import DatabaseError, ExitCode
+
+SQLITE_MAGIC = b"SQLite format 3\x00"
+
+# pair_id = MAX_IMAGE_ID * min(id) + max(id) (COLMAP's database.h).
+MAX_IMAGE_ID = 2147483647
+
+# Columns an edit reads or writes. qvec/tvec (COLMAP >= 3.7) and camera1/camera2 (COLMAP 4)
+# are optional: the undo log copies whatever columns the table has.
+REQUIRED_COLUMNS = {
+    "images": {"image_id", "name", "camera_id"},
+    "cameras": {"camera_id"},
+    "matches": {"pair_id", "rows", "cols", "data"},
+    "two_view_geometries": {"pair_id", "rows", "cols", "data", "config", "F", "E", "H"},
+}
+
+# TwoViewGeometryConfiguration.DEGENERATE: what COLMAP itself writes for a pair that fails
+# verification (rows=0, data NULL). The matchers skip a pair that has both a matches row and a
+# two_view_geometries row, so such a tombstone survives a re-run matcher (notes §1.5).
+CONFIG_DEGENERATE = 1
+
+
+def pair_id_to_image_pair(pair_id: int) -> tuple[int, int]:
+    return pair_id // MAX_IMAGE_ID, pair_id % MAX_IMAGE_ID
+
+
+def image_pair_to_pair_id(image_id1: int, image_id2: int) -> int:
+    a, b = sorted((image_id1, image_id2))
+    return MAX_IMAGE_ID * a + b
+
+
+@dataclass(frozen=True)
+class CandidatePair:
+    """A verified pair with at least ``min_inliers`` inliers: what a scorer scores.
+
+    ``image_id1 < image_id2`` as in COLMAP's pair_id; ``config`` is the raw
+    ``TwoViewGeometryConfiguration`` value.
+    """
+
+    pair_id: int
+    image_id1: int
+    image_id2: int
+    name1: str
+    name2: str
+    num_matches: int
+    num_inliers: int
+    config: int
+
+
+@dataclass(frozen=True)
+class PairListing:
+    """Every pair of the database, sorted into what filtering does with it."""
+
+    candidates: list[CandidatePair]
+    below_min_inliers: int  # verified, 0 < inliers < min_inliers: counted, never scored
+    unverified: int  # a two_view_geometries row with no inliers (failed, or a tombstone)
+    matched_only: int  # raw matches but no two_view_geometries row
+
+
+class ColmapDatabase:
+    """A validated COLMAP database file, opened with ``sqlite3``.
+
+    Open with :meth:`open`; ``writable=False`` opens it read-only (the file stays
+    byte-identical), ``writable=True`` checks first that an edit can take the write lock.
+    """
+
+    def __init__(self, path: Path, connection: sqlite3.Connection, writable: bool):
+        self.path = path
+        self.connection = connection
+        self.writable = writable
+        self.columns = {
+            table: table_columns(connection, table) for table in ("matches", "two_view_geometries")
+        }
+
+    @classmethod
+    def open(cls, path: str | os.PathLike, *, writable: bool, lock_timeout: float = 5.0):
+        path = Path(path)
+        check_is_sqlite_file(path)
+        if writable:
+            check_can_write(path)
+        connection = connect(path, writable=writable, lock_timeout=lock_timeout)
+        try:
+            check_schema(connection, path)
+            if writable:
+                check_not_locked(connection, path)
+        except BaseException:
+            connection.close()
+            raise
+        return cls(path, connection, writable)
+
+    def close(self) -> None:
+        self.connection.close()
+
+    def __enter__(self) -> ColmapDatabase:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def image_names(self) -> dict[int, str]:
+        """image_id -> name, for every image in the database."""
+        return dict(self.connection.execute("SELECT image_id, name FROM images"))
+
+    def list_pairs(self, min_inliers: int = 15) -> PairListing:
+        """Candidates (``rows >= min_inliers`` in two_view_geometries), sorted by pair_id."""
+        names = self.image_names()
+        num_matches = dict(self.connection.execute("SELECT pair_id, rows FROM matches"))
+        candidates, below, unverified = [], 0, 0
+        rows = self.connection.execute(
+            "SELECT pair_id, rows, config FROM two_view_geometries ORDER BY pair_id"
+        )
+        for pair_id, num_inliers, config in rows:
+            if num_inliers <= 0:
+                unverified += 1
+                continue
+            if num_inliers < min_inliers:
+                below += 1
+                continue
+            image_id1, image_id2 = pair_id_to_image_pair(pair_id)
+            missing = [i for i in (image_id1, image_id2) if i not in names]
+            if missing:
+                raise DatabaseError(
+                    f"{self.path}: two_view_geometries pair_id {pair_id} names image id(s) "
+                    f"{missing} that are not in the images table; the database is inconsistent"
+                )
+            candidates.append(
+                CandidatePair(
+                    pair_id=pair_id,
+                    image_id1=image_id1,
+                    image_id2=image_id2,
+                    name1=names[image_id1],
+                    name2=names[image_id2],
+                    num_matches=num_matches.get(pair_id, 0),
+                    num_inliers=num_inliers,
+                    config=config,
+                )
+            )
+        (matched_only,) = self.connection.execute(
+            "SELECT count(*) FROM matches WHERE pair_id NOT IN "
+            "(SELECT pair_id FROM two_view_geometries)"
+        ).fetchone()
+        return PairListing(candidates, below, unverified, matched_only)
+
+    def read_inlier_matches(self, pair_id: int) -> tuple[int, int, bytes | None]:
+        """(rows, cols, data) of one pair's verified inliers (``data`` is uint32 pairs)."""
+        row = self.connection.execute(
+            "SELECT rows, cols, data FROM two_view_geometries WHERE pair_id = ?", (pair_id,)
+        ).fetchone()
+        return row if row is not None else (0, 2, None)
+
+
+def table_columns(connection: sqlite3.Connection, table: str) -> list[str]:
+    return [row[1] for row in connection.execute(f"PRAGMA table_info({table})")]
+
+
+def check_is_sqlite_file(path: Path) -> None:
+    if not path.exists():
+        raise DatabaseError(f"{path}: no such file", ExitCode.DATABASE_MISSING)
+    if path.is_dir():
+        raise DatabaseError(
+            f"{path}: is a folder, not a COLMAP database file (pass the database.db inside it)",
+            ExitCode.NOT_SQLITE,
+        )
+    try:
+        with open(path, "rb") as handle:
+            header = handle.read(len(SQLITE_MAGIC))
+    except PermissionError as err:
+        raise DatabaseError(
+            f"{path}: cannot read the file ({err.strerror})", ExitCode.NOT_SQLITE
+        ) from None
+    if header != SQLITE_MAGIC:
+        what = "an empty file" if not header else "not an SQLite file"
+        raise DatabaseError(
+            f"{path}: {what}, so not a COLMAP database (expected a database.db written by "
+            "colmap feature_extractor / pycolmap)",
+            ExitCode.NOT_SQLITE,
+        )
+
+
+def check_can_write(path: Path) -> None:
+    # SQLite in WAL mode also creates database.db-wal / -shm beside the file, and the undo log
+    # goes there too, so the folder must be writable as well as the file.
+    if not os.access(path, os.W_OK):
+        raise DatabaseError(
+            f"{path}: the file is read-only; make it writable or use --dry-run to score and "
+            "report without editing",
+            ExitCode.DATABASE_READ_ONLY,
+        )
+    if not os.access(path.parent if str(path.parent) else Path("."), os.W_OK | os.X_OK):
+        raise DatabaseError(
+            f"{path.parent}: the folder is read-only, so neither SQLite's journal nor the undo "
+            "log can be written beside the database; use --dry-run, or copy the database to a "
+            "writable place",
+            ExitCode.DATABASE_READ_ONLY,
+        )
+
+
+def connect(path: Path, *, writable: bool, lock_timeout: float) -> sqlite3.Connection:
+    uri = path.resolve().as_uri() + ("" if writable else "?mode=ro")
+    try:
+        connection = sqlite3.connect(uri, uri=True, timeout=lock_timeout, isolation_level=None)
+        connection.execute("SELECT count(*) FROM sqlite_master").fetchone()
+    except sqlite3.DatabaseError as err:
+        raise classify_sqlite_error(err, path) from err
+    if writable:
+        # COLMAP runs with synchronous=OFF (a per-connection setting). An edit must survive a
+        # power cut once it reports success, so ours syncs the WAL on commit.
+        connection.execute("PRAGMA synchronous=FULL")
+    return connection
+
+
+def classify_sqlite_error(err: sqlite3.Error, path: Path) -> DatabaseError:
+    text = str(err)
+    if "locked" in text or "busy" in text:
+        return DatabaseError(
+            f"{path}: the database is locked by another process (a running COLMAP matcher or "
+            "mapper?); wait for it to finish and try again",
+            ExitCode.DATABASE_LOCKED,
+        )
+    if "readonly" in text or "read-only" in text:
+        return DatabaseError(
+            f"{path}: cannot write to the database ({text}); use --dry-run to only score",
+            ExitCode.DATABASE_READ_ONLY,
+        )
+    if "not a database" in text or "malformed" in text:
+        return DatabaseError(f"{path}: not a valid SQLite database ({text})", ExitCode.NOT_SQLITE)
+    return DatabaseError(f"{path}: SQLite error: {text}", ExitCode.NOT_COLMAP)
+
+
+def check_schema(connection: sqlite3.Connection, path: Path) -> None:
+    try:
+        tables = {row[0] for row in connection.execute("SELECT name FROM sqlite_master")}
+    except sqlite3.DatabaseError as err:
+        raise classify_sqlite_error(err, path) from err
+    missing_tables = sorted(set(REQUIRED_COLUMNS) - tables)
+    if missing_tables:
+        raise DatabaseError(
+            f"{path}: an SQLite file but not a COLMAP database: missing table(s) "
+            f"{', '.join(missing_tables)}",
+            ExitCode.NOT_COLMAP,
+        )
+    problems = []
+    for table, required in REQUIRED_COLUMNS.items():
+        missing = required - set(table_columns(connection, table))
+        if missing:
+            problems.append(f"{table} lacks {', '.join(sorted(missing))}")
+    if problems:
+        raise DatabaseError(
+            f"{path}: unexpected COLMAP schema ({'; '.join(problems)}); this tool reads "
+            "databases written by COLMAP 3.6 or newer",
+            ExitCode.NOT_COLMAP,
+        )
+
+
+def check_not_locked(connection: sqlite3.Connection, path: Path) -> None:
+    """Fail now, not after an hour of scoring, when another process holds the write lock."""
+    try:
+        connection.execute("BEGIN IMMEDIATE")
+        connection.execute("ROLLBACK")
+    except sqlite3.OperationalError as err:
+        raise classify_sqlite_error(err, path) from err

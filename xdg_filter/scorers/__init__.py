@@ -1,0 +1,46 @@
+"""Scorers: candidate pairs -> p(match) keyed by pair_id. ``make_scorer`` picks one by name."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from xdg_filter.errors import ScoresError
+from xdg_filter.scorers.base import PairScores, Scorer, ScoringInputs
+from xdg_filter.scorers.file import FileScorer
+
+SCORER_NAMES = ("auto", "file", "xdg")
+
+
+@dataclass
+class ScorerOptions:
+    """Everything any scorer may need, as the CLI collected it."""
+
+    scores: Sequence[Path] = ()
+    weights: Path | None = None
+    device: str = "auto"
+    batch_size: int | None = None
+    resolution: int = 560
+    skip_unreadable: bool = False
+    extra: dict = field(default_factory=dict)
+
+
+def make_scorer(name: str, options: ScorerOptions) -> Scorer:
+    """``auto``: the score files when given, else XDG when its weights resolve."""
+    if name not in SCORER_NAMES:
+        raise ScoresError(f"unknown scorer {name!r}; choose one of {', '.join(SCORER_NAMES)}")
+    if name == "file" or (name == "auto" and options.scores):
+        return FileScorer(options.scores)
+    if options.scores:
+        raise ScoresError(f"--scores files are only read by --scorer file (not {name})")
+    return make_xdg_scorer(options, required=name == "xdg")
+
+
+def make_xdg_scorer(options: ScorerOptions, required: bool) -> Scorer:
+    from xdg_filter.scorers.xdg import XDGScorer  # torch: imported only when needed
+
+    return XDGScorer.from_options(options, required=required)
+
+
+__all__ = ["PairScores", "Scorer", "ScoringInputs", "ScorerOptions", "FileScorer", "make_scorer"]

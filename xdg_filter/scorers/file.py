@@ -1,0 +1,156 @@
+"""Scores computed elsewhere, read from the TSV that ``--scores-out`` writes.
+
+The exchange format, one scored pair a line, keyed by image *names* (never by row position):
+
+    image1<TAB>image2<TAB>p_match<TAB>inliers<TAB>pair_id
+
+The header line is written and, when present, read by column name; ``inliers`` and ``pair_id``
+are optional on input (when ``pair_id`` is given it must agree with the database, which catches
+a file written for another database). Lines starting with ``#`` are comments.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from xdg_filter.colmap.database import CandidatePair, image_pair_to_pair_id
+from xdg_filter.errors import ScoresError
+from xdg_filter.scorers.base import PairScores, ScoringInputs
+
+COLUMNS = ("image1", "image2", "p_match", "inliers", "pair_id")
+
+
+@dataclass(frozen=True)
+class ScoreLine:
+    image1: str
+    image2: str
+    p_match: float
+    pair_id: int | None
+    where: str  # "file:line", for messages
+
+
+def write_scores(path: Path, candidates: Sequence[CandidatePair], p_match: dict[int, float]) -> int:
+    """Write every scored candidate; returns the number of lines written."""
+    lines = ["\t".join(COLUMNS)]
+    for pair in candidates:
+        if pair.pair_id in p_match:
+            check_tsv_safe(pair.name1, pair.name2)
+            lines.append(
+                f"{pair.name1}\t{pair.name2}\t{p_match[pair.pair_id]:.6f}\t"
+                f"{pair.num_inliers}\t{pair.pair_id}"
+            )
+    Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return len(lines) - 1
+
+
+def check_tsv_safe(*names: str) -> None:
+    for name in names:
+        if "\t" in name or "\n" in name:
+            raise ScoresError(f"image name {name!r} contains a tab or newline; cannot write TSV")
+
+
+def read_score_lines(path: Path) -> list[ScoreLine]:
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ScoresError(f"{path}: no such score file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ScoresError(f"{path}: cannot read the score file ({err})") from None
+    columns: dict[str, int] | None = None
+    lines = []
+    for number, raw in enumerate(text.splitlines(), start=1):
+        if not raw.strip() or raw.startswith("#"):
+            continue
+        fields = raw.rstrip("\r").split("\t")
+        where = f"{path}:{number}"
+        if columns is None and "p_match" in fields:
+            columns = {name: k for k, name in enumerate(fields)}
+            missing = {"image1", "image2", "p_match"} - set(columns)
+            if missing:
+                raise ScoresError(f"{where}: header lacks column(s) {', '.join(sorted(missing))}")
+            continue
+        index = columns or {"image1": 0, "image2": 1, "p_match": 2}
+        if len(fields) <= max(index[c] for c in ("image1", "image2", "p_match")):
+            raise ScoresError(
+                f"{where}: expected tab-separated image1, image2, p_match; got {raw!r}"
+            )
+        try:
+            p = float(fields[index["p_match"]])
+        except ValueError:
+            raise ScoresError(
+                f"{where}: p_match {fields[index['p_match']]!r} is not a number"
+            ) from None
+        if not (0.0 <= p <= 1.0) or math.isnan(p):
+            raise ScoresError(f"{where}: p_match {p} is outside [0, 1]")
+        pair_id = None
+        if "pair_id" in index and index["pair_id"] < len(fields) and fields[index["pair_id"]]:
+            try:
+                pair_id = int(fields[index["pair_id"]])
+            except ValueError:
+                raise ScoresError(
+                    f"{where}: pair_id {fields[index['pair_id']]!r} is not an int"
+                ) from None
+        lines.append(ScoreLine(fields[index["image1"]], fields[index["image2"]], p, pair_id, where))
+    return lines
+
+
+def match_scores_to_pairs(
+    lines: Iterable[ScoreLine], image_names: dict[int, str]
+) -> dict[int, float]:
+    """Key score lines by the database's pair_id; unknown names or conflicts are an error."""
+    image_ids = {name: image_id for image_id, name in image_names.items()}
+    unknown = sorted({n for line in lines for n in (line.image1, line.image2)} - set(image_ids))
+    if unknown:
+        raise ScoresError(
+            f"{len(unknown)} image name(s) in the score file are not in the database: "
+            f"{shorten(unknown)}. Was the file written for another database?"
+        )
+    p_match: dict[int, float] = {}
+    seen_at: dict[int, str] = {}
+    for line in lines:
+        pair_id = image_pair_to_pair_id(image_ids[line.image1], image_ids[line.image2])
+        if line.pair_id is not None and line.pair_id != pair_id:
+            raise ScoresError(
+                f"{line.where}: pair_id {line.pair_id} for {line.image1} / {line.image2}, but "
+                f"this database gives that pair pair_id {pair_id}: the file was written for "
+                "another database"
+            )
+        if pair_id in p_match and p_match[pair_id] != line.p_match:
+            raise ScoresError(
+                f"{line.where}: {line.image1} / {line.image2} scored {line.p_match} here but "
+                f"{p_match[pair_id]} at {seen_at[pair_id]}"
+            )
+        p_match[pair_id], seen_at[pair_id] = line.p_match, line.where
+    return p_match
+
+
+def shorten(items: Sequence[str], limit: int = 10) -> str:
+    shown = ", ".join(items[:limit])
+    return shown + (f", ... ({len(items) - limit} more)" if len(items) > limit else "")
+
+
+class FileScorer:
+    """Applies scores from one or more TSV files; every candidate must have a score."""
+
+    name = "file"
+
+    def __init__(self, paths: Sequence[Path]):
+        if not paths:
+            raise ScoresError("--scorer file needs at least one --scores FILE")
+        self.paths = [Path(p) for p in paths]
+
+    def score(self, inputs: ScoringInputs) -> PairScores:
+        lines = [line for path in self.paths for line in read_score_lines(path)]
+        p_match = match_scores_to_pairs(lines, inputs.image_names)
+        missing = [c for c in inputs.candidates if c.pair_id not in p_match]
+        if missing:
+            raise ScoresError(
+                f"{len(missing)} of {len(inputs.candidates)} candidate pairs have no score in "
+                f"{', '.join(map(str, self.paths))}: "
+                f"{shorten([f'{c.name1} {c.name2}' for c in missing])}"
+            )
+        candidate_ids = {c.pair_id for c in inputs.candidates}
+        return PairScores({k: v for k, v in p_match.items() if k in candidate_ids})
