@@ -9,11 +9,12 @@ two scenes into one model. Neutralising the injected pairs gives two models agai
 from __future__ import annotations
 
 import hashlib
-import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
 
 import pycolmap
+
+from xdg_filter.colmap.database import connect
 
 
 @dataclass(frozen=True)
@@ -88,7 +89,7 @@ def build_synthetic_doppelgangers(
 
 def row_hashes(database: Path) -> dict[str, dict[int, str]]:
     """sha256 of every row of matches and two_view_geometries, by pair_id (all columns)."""
-    conn = sqlite3.connect(database.resolve().as_uri() + "?mode=ro", uri=True)
+    conn = connect(database, writable=False, lock_timeout=1.0)
     try:
         hashes = {}
         for table in ("matches", "two_view_geometries"):

@@ -197,7 +197,9 @@ def check_is_sqlite_file(path: Path) -> None:
 def check_can_write(path: Path) -> None:
     # SQLite in WAL mode also creates database.db-wal / -shm beside the file, and the undo log
     # goes there too, so the folder must be writable as well as the file.
-    if not os.access(path, os.W_OK):
+    # The write bits are checked too: root may write anywhere, but a database someone made
+    # read-only (chmod a-w) is a statement we respect, as `rm` does.
+    if not os.access(path, os.W_OK) or not path.stat().st_mode & 0o222:
         raise DatabaseError(
             f"{path}: the file is read-only; make it writable or use --dry-run to score and "
             "report without editing",
@@ -213,7 +215,14 @@ def check_can_write(path: Path) -> None:
 
 
 def connect(path: Path, *, writable: bool, lock_timeout: float) -> sqlite3.Connection:
-    uri = path.resolve().as_uri() + ("" if writable else "?mode=ro")
+    uri = path.resolve().as_uri()
+    if not writable:
+        # Read-only must leave no trace: in WAL mode even a read-only connection creates
+        # database.db-wal and -shm and cannot remove them. With no -wal file present, no
+        # process has the database open, so it is safe to read it as immutable (no locks,
+        # no side files). Otherwise another process is writing: read through its WAL.
+        wal = path.with_name(path.name + "-wal")
+        uri += "?mode=ro" if wal.exists() else "?mode=ro&immutable=1"
     try:
         connection = sqlite3.connect(uri, uri=True, timeout=lock_timeout, isolation_level=None)
         connection.execute("SELECT count(*) FROM sqlite_master").fetchone()

@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from xdg_filter.colmap.database import connect
 from xdg_filter.errors import MappingError
 
 MAPPERS = ("incremental", "global")
@@ -80,7 +81,7 @@ def colmap_log_level(verbose: bool):
 
 def copy_database(source: Path, target: Path) -> None:
     """A WAL-safe copy (SQLite's backup API; ``shutil.copy`` can miss the -wal file)."""
-    src = sqlite3.connect(source.resolve().as_uri() + "?mode=ro", uri=True)
+    src = connect(source, writable=False, lock_timeout=5.0)
     try:
         dst = sqlite3.connect(target)
         try:

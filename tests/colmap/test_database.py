@@ -1,0 +1,170 @@
+"""Opening and validating a COLMAP database, and listing candidate pairs."""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pycolmap
+import pytest
+
+from xdg_filter.colmap.database import ColmapDatabase, image_pair_to_pair_id
+from xdg_filter.errors import DatabaseError, ExitCode
+
+
+def set_inliers(database, pair_id: int, rows: int) -> None:
+    conn = sqlite3.connect(database)
+    conn.execute("UPDATE two_view_geometries SET rows = ? WHERE pair_id = ?", (rows, pair_id))
+    conn.commit()
+    conn.close()
+
+
+def test_candidates_are_verified_pairs_with_at_least_min_inliers(synthetic):
+    with ColmapDatabase.open(synthetic.database, writable=False) as db:
+        listing = db.list_pairs(min_inliers=15)
+        pair = listing.candidates[0]
+    set_inliers(synthetic.database, pair.pair_id, 14)
+    with ColmapDatabase.open(synthetic.database, writable=False) as db:
+        after = db.list_pairs(min_inliers=15)
+        assert pair.pair_id not in {c.pair_id for c in after.candidates}
+        assert after.below_min_inliers == 1
+        assert len(after.candidates) == len(listing.candidates) - 1
+        assert pair.pair_id in {c.pair_id for c in db.list_pairs(min_inliers=14).candidates}
+
+
+def test_candidate_carries_ids_names_matches_inliers_and_config(synthetic):
+    with ColmapDatabase.open(synthetic.database, writable=False) as db:
+        listing = db.list_pairs()
+    with pycolmap.Database.open(str(synthetic.database)) as db:
+        for c in listing.candidates[:5]:
+            assert c.image_id1 < c.image_id2
+            assert c.pair_id == pycolmap.image_pair_to_pair_id(c.image_id1, c.image_id2)
+            assert c.name1 == db.read_image(c.image_id1).name
+            assert c.num_matches == len(db.read_matches(c.image_id1, c.image_id2))
+            g = db.read_two_view_geometry(c.image_id1, c.image_id2)
+            assert c.num_inliers == len(g.inlier_matches)
+            assert c.config == int(g.config)
+
+
+def test_pairs_without_inliers_are_counted_as_unverified(synthetic):
+    with ColmapDatabase.open(synthetic.database, writable=False) as db:
+        first = db.list_pairs().candidates[0]
+    set_inliers(synthetic.database, first.pair_id, 0)
+    with ColmapDatabase.open(synthetic.database, writable=False) as db:
+        assert db.list_pairs().unverified == 1
+
+
+def test_pair_id_formula_matches_pycolmap():
+    for a, b in [(1, 2), (7, 3), (100, 2147483646)]:
+        assert image_pair_to_pair_id(a, b) == pycolmap.image_pair_to_pair_id(a, b)
+
+
+def expect_refusal(path, code, writable=True, words=()):
+    with pytest.raises(DatabaseError) as info:
+        ColmapDatabase.open(path, writable=writable)
+    assert info.value.code == code
+    for word in words:
+        assert word in str(info.value)
+    return info.value
+
+
+def test_missing_file_is_refused(tmp_path):
+    expect_refusal(tmp_path / "nope.db", ExitCode.DATABASE_MISSING, words=["no such file"])
+    assert not (tmp_path / "nope.db").exists()  # never created, unlike pycolmap's open
+
+
+def test_folder_is_refused(tmp_path):
+    expect_refusal(tmp_path, ExitCode.NOT_SQLITE, words=["folder"])
+
+
+def test_text_file_is_refused_as_not_sqlite(tmp_path):
+    path = tmp_path / "database.db"
+    path.write_text("not a database at all\n")
+    expect_refusal(path, ExitCode.NOT_SQLITE, words=["not an SQLite file"])
+
+
+def test_empty_file_is_refused(tmp_path):
+    path = tmp_path / "database.db"
+    path.write_bytes(b"")
+    expect_refusal(path, ExitCode.NOT_SQLITE, words=["empty"])
+
+
+def test_sqlite_file_without_colmap_tables_is_refused(tmp_path):
+    path = tmp_path / "other.db"
+    conn = sqlite3.connect(path)
+    conn.execute("CREATE TABLE songs (id INTEGER, title TEXT)")
+    conn.commit()
+    conn.close()
+    expect_refusal(
+        path, ExitCode.NOT_COLMAP, words=["not a COLMAP database", "two_view_geometries"]
+    )
+
+
+def test_colmap_database_with_wrong_schema_is_refused(synthetic):
+    conn = sqlite3.connect(synthetic.database)
+    conn.execute("ALTER TABLE two_view_geometries DROP COLUMN config")
+    conn.commit()
+    conn.close()
+    expect_refusal(synthetic.database, ExitCode.NOT_COLMAP, words=["config"])
+
+
+def test_pair_naming_an_unknown_image_is_an_error(synthetic):
+    conn = sqlite3.connect(synthetic.database)
+    conn.execute("DELETE FROM images WHERE image_id = 1")
+    conn.commit()
+    conn.close()
+    with (
+        ColmapDatabase.open(synthetic.database, writable=False) as db,
+        pytest.raises(DatabaseError),
+    ):
+        db.list_pairs()
+
+
+def test_read_only_file_is_refused_unless_reading(synthetic):
+    os.chmod(synthetic.database, 0o444)
+    expect_refusal(synthetic.database, ExitCode.DATABASE_READ_ONLY, words=["--dry-run"])
+    with ColmapDatabase.open(synthetic.database, writable=False) as db:
+        assert db.list_pairs().candidates
+
+
+def hold_write_lock(database):
+    """A separate process that holds the database's write lock until killed."""
+    code = (
+        "import sqlite3, sys, time\n"
+        f"c = sqlite3.connect({str(database)!r}, isolation_level=None)\n"
+        "c.execute('BEGIN IMMEDIATE')\n"
+        "print('locked', flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "locked"
+    return holder
+
+
+def test_database_locked_by_another_process_is_refused(synthetic):
+    holder = hold_write_lock(synthetic.database)
+    try:
+        start = time.perf_counter()
+        with pytest.raises(DatabaseError) as info:
+            ColmapDatabase.open(synthetic.database, writable=True, lock_timeout=0.2)
+        assert info.value.code == ExitCode.DATABASE_LOCKED
+        assert "locked by another process" in str(info.value)
+        assert time.perf_counter() - start < 5
+        # Reading (a dry run) still works while COLMAP writes.
+        with ColmapDatabase.open(synthetic.database, writable=False) as db:
+            assert db.list_pairs().candidates
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+@pytest.mark.parametrize("folder", ["with space", "ünïcødé ✓"])
+def test_paths_with_spaces_and_non_ascii_open(tmp_path, folder):
+    from synthetic import build_synthetic_doppelgangers
+
+    scene = build_synthetic_doppelgangers(tmp_path / folder, name="my data base.db")
+    with ColmapDatabase.open(scene.database, writable=True) as db:
+        assert len(db.list_pairs().candidates) == 60

@@ -1,0 +1,244 @@
+"""The edit: what each remove mode does to mapping and to a re-run matcher, undo, atomicity."""
+
+from __future__ import annotations
+
+import sqlite3
+
+import pycolmap
+import pytest
+from clirun import xdg, xdg_json, xdg_process
+from synthetic import file_hash, row_hashes
+
+from xdg_filter.colmap.database import ColmapDatabase
+from xdg_filter.colmap.edit import RemoveMode, apply_edit, undo_latest, undo_log_path
+from xdg_filter.errors import ExitCode, UndoError
+
+
+def injected_pairs(scene, db):
+    return [
+        c for c in db.list_pairs().candidates if frozenset((c.name1, c.name2)) in scene.injected_set
+    ]
+
+
+def edit(scene, mode=RemoveMode.TOMBSTONE, delete_matches=False):
+    with ColmapDatabase.open(scene.database, writable=True) as db:
+        removed = injected_pairs(scene, db)
+        return apply_edit(
+            db, removed, {p.pair_id: 0.1 for p in removed}, mode=mode, delete_matches=delete_matches
+        )
+
+
+def map_models(scene, tmp_path):
+    previous = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 2
+    try:
+        models = pycolmap.incremental_mapping(
+            str(scene.database),
+            str(scene.database.parent),
+            str(tmp_path / "sparse"),
+            options=pycolmap.IncrementalPipelineOptions(
+                num_threads=2, random_seed=0, extract_colors=False
+            ),
+        )
+    finally:
+        pycolmap.logging.minloglevel = previous
+    return sorted((m.num_reg_images() for m in models.values()), reverse=True)
+
+
+def rematch(scene):
+    previous = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 2
+    try:
+        pycolmap.match_exhaustive(
+            str(scene.database),
+            matching_options=pycolmap.FeatureMatchingOptions(num_threads=2),
+            device=pycolmap.Device.cpu,
+        )
+    finally:
+        pycolmap.logging.minloglevel = previous
+
+
+def tvg_rows(scene):
+    conn = sqlite3.connect(scene.database)
+    try:
+        return dict(conn.execute("SELECT pair_id, rows FROM two_view_geometries"))
+    finally:
+        conn.close()
+
+
+def injected_ids(scene):
+    with ColmapDatabase.open(scene.database, writable=False) as db:
+        return [p.pair_id for p in injected_pairs(scene, db)]
+
+
+def test_unfiltered_synthetic_scene_folds_into_one_model(synthetic, tmp_path):
+    assert map_models(synthetic, tmp_path) == [16]
+
+
+@pytest.mark.parametrize("mode", [RemoveMode.TOMBSTONE, RemoveMode.DELETE])
+def test_each_remove_mode_splits_the_fold_in_incremental_mapping(synthetic, tmp_path, mode):
+    edit(synthetic, mode)
+    assert map_models(synthetic, tmp_path) == [8, 8]
+
+
+def test_tombstone_survives_a_rerun_matcher(synthetic):
+    ids = injected_ids(synthetic)
+    edit(synthetic, RemoveMode.TOMBSTONE)
+    rematch(synthetic)
+    rows = tvg_rows(synthetic)
+    # (The re-run also matches the cross pairs the synthetic fixture never had; only the
+    # tombstoned pairs are the question here.)
+    assert all(rows[i] == 0 for i in ids)
+
+
+def test_tombstone_is_what_colmap_writes_for_a_failed_pair(synthetic):
+    ids = injected_ids(synthetic)
+    edit(synthetic, RemoveMode.TOMBSTONE)
+    with pycolmap.Database.open(str(synthetic.database)) as db:
+        for pair_id in ids:
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            g = db.read_two_view_geometry(a, b)
+            assert g.config == pycolmap.TwoViewGeometryConfiguration.DEGENERATE
+            assert len(g.inlier_matches) == 0
+            assert len(db.read_matches(a, b)) > 0  # raw matches are kept
+
+
+def test_delete_is_undone_by_a_rerun_matcher_as_documented(synthetic):
+    ids = injected_ids(synthetic)
+    edit(synthetic, RemoveMode.DELETE)
+    assert not any(i in tvg_rows(synthetic) for i in ids)
+    rematch(synthetic)
+    assert all(tvg_rows(synthetic)[i] > 0 for i in ids)
+
+
+def test_delete_matches_removes_both_rows(synthetic):
+    ids = injected_ids(synthetic)
+    edit(synthetic, RemoveMode.DELETE, delete_matches=True)
+    hashes = row_hashes(synthetic.database)
+    assert not any(i in hashes["matches"] or i in hashes["two_view_geometries"] for i in ids)
+
+
+@pytest.mark.parametrize(
+    "mode,delete_matches",
+    [(RemoveMode.TOMBSTONE, False), (RemoveMode.DELETE, False), (RemoveMode.DELETE, True)],
+)
+def test_undo_restores_every_removed_pair_byte_for_byte(synthetic, mode, delete_matches):
+    before = row_hashes(synthetic.database)
+    edit(synthetic, mode, delete_matches)
+    assert row_hashes(synthetic.database) != before
+    with ColmapDatabase.open(synthetic.database, writable=True) as db:
+        result = undo_latest(db)
+    assert result.pairs == 4
+    assert row_hashes(synthetic.database) == before
+
+
+def test_repeated_runs_stack_and_undo_in_reverse_order(synthetic, scores_file):
+    h0 = row_hashes(synthetic.database)
+    assert xdg(synthetic.database, "--scores", scores_file, "-q").exit_code == 0
+    h1 = row_hashes(synthetic.database)
+    # The second run removes more (a higher threshold removes the 0.95 pairs too).
+    assert xdg(synthetic.database, "--scores", scores_file, "-t", "0.99", "-q").exit_code == 0
+    assert row_hashes(synthetic.database) != h1
+    code, out = xdg_json(synthetic.database, "--undo")
+    assert code == 0 and out["undone_run"] == 2
+    assert row_hashes(synthetic.database) == h1
+    code, out = xdg_json(synthetic.database, "--undo")
+    assert code == 0 and out["undone_run"] == 1 and out["runs_left"] == 0
+    assert row_hashes(synthetic.database) == h0
+    result = xdg(synthetic.database, "--undo")
+    assert result.exit_code == ExitCode.UNDO and "nothing to undo" in result.stderr
+
+
+def test_undo_without_log_is_refused(synthetic):
+    result = xdg(synthetic.database, "--undo")
+    assert result.exit_code == ExitCode.UNDO
+    assert "no undo log" in result.stderr
+
+
+def test_undo_refuses_pairs_changed_after_the_run_unless_forced(synthetic):
+    ids = injected_ids(synthetic)
+    before = row_hashes(synthetic.database)
+    edit(synthetic, RemoveMode.DELETE)
+    rematch(synthetic)  # brings the deleted pairs back: undo must not overwrite them blindly
+    after_rematch = row_hashes(synthetic.database)
+    with (
+        ColmapDatabase.open(synthetic.database, writable=True) as db,
+        pytest.raises(UndoError, match="changed after that run"),
+    ):
+        undo_latest(db)
+    assert row_hashes(synthetic.database) == after_rematch
+    with ColmapDatabase.open(synthetic.database, writable=True) as db:
+        undo_latest(db, force=True)
+    restored = row_hashes(synthetic.database)["two_view_geometries"]
+    assert {k: restored[k] for k in before["two_view_geometries"]} == before["two_view_geometries"]
+    assert all(i in tvg_rows(synthetic) for i in ids)
+
+
+def test_undo_refuses_a_different_database_at_the_same_path(synthetic, tmp_path):
+    edit(synthetic)
+    conn = sqlite3.connect(synthetic.database)
+    conn.execute("UPDATE images SET name = 'renamed_' || name")
+    conn.commit()
+    conn.close()
+    with (
+        ColmapDatabase.open(synthetic.database, writable=True) as db,
+        pytest.raises(UndoError, match="do not match the undo log"),
+    ):
+        undo_latest(db)
+
+
+def test_dry_run_leaves_the_file_byte_identical(synthetic, scores_file):
+    digest = file_hash(synthetic.database)
+    code, out = xdg_json(synthetic.database, "--scores", scores_file, "--dry-run")
+    assert code == 0 and out["dry_run"] is True and out["pairs"]["removed"] == 4
+    assert file_hash(synthetic.database) == digest
+    assert not undo_log_path(synthetic.database).exists()
+    assert not synthetic.database.with_name(synthetic.database.name + "-wal").exists()
+
+
+def test_dry_run_then_map_maps_a_copy_and_leaves_the_file_byte_identical(
+    synthetic, scores_file, tmp_path
+):
+    digest = file_hash(synthetic.database)
+    code, out = xdg_json(
+        synthetic.database,
+        "--scores",
+        scores_file,
+        "--dry-run",
+        "--then-map",
+        "--output",
+        tmp_path / "m",
+    )
+    assert code == 0
+    assert [m["registered"] for m in out["mapping"]["models"]] == [8, 8]
+    assert file_hash(synthetic.database) == digest
+
+
+@pytest.mark.parametrize("fault", ["after-undo-log", "mid-edit"])
+def test_a_kill_before_commit_leaves_the_database_untouched(synthetic, scores_file, fault):
+    before = row_hashes(synthetic.database)
+    killed = xdg_process(
+        synthetic.database, "--scores", scores_file, "-q", env={"XDG_FILTER_FAULT": fault}
+    )
+    assert killed.returncode == -9
+    assert row_hashes(synthetic.database) == before
+    # The interrupted run is settled (dropped) and a new run works and can be undone.
+    result = xdg(synthetic.database, "--scores", scores_file, "-q")
+    assert result.exit_code == 0
+    code, out = xdg_json(synthetic.database, "--undo")
+    assert code == 0 and out["runs_left"] == 0
+    assert row_hashes(synthetic.database) == before
+
+
+def test_a_kill_after_commit_keeps_the_whole_edit_and_it_can_be_undone(synthetic, scores_file):
+    ids = injected_ids(synthetic)
+    before = row_hashes(synthetic.database)
+    killed = xdg_process(
+        synthetic.database, "--scores", scores_file, "-q", env={"XDG_FILTER_FAULT": "after-edit"}
+    )
+    assert killed.returncode == -9
+    rows = tvg_rows(synthetic)
+    assert all(rows[i] == 0 for i in ids)  # all removed pairs, not some
+    code, out = xdg_json(synthetic.database, "--undo")
+    assert code == 0 and out["pairs_restored"] == 4
+    assert row_hashes(synthetic.database) == before
