@@ -202,6 +202,7 @@ def main() -> None:
 )
 def filter_command(database, **kw) -> None:
     quiet, as_json = kw.pop("quiet"), kw.pop("as_json")
+    check_usage(kw)
     try:
         if kw["do_undo"]:
             result = undo(database, force=kw["force"], lock_timeout=kw["lock_timeout"])
@@ -250,7 +251,6 @@ def filter_command(database, **kw) -> None:
             resolution=kw["resolution"],
             skip_unreadable=kw["skip_unreadable"],
         )
-        check_usage(kw)
         report = run(
             options,
             lambda: make_scorer(kw["scorer"], scorer_options),

@@ -1,0 +1,315 @@
+"""The command line as a script sees it: JSON schema, exit codes, score exchange, mapping."""
+
+from __future__ import annotations
+
+import json
+import os
+import sqlite3
+
+import pytest
+from clirun import xdg, xdg_json, xdg_process
+from colmap.test_database import hold_write_lock
+from conftest import known_answer_scores
+from synthetic import file_hash, row_hashes
+
+from xdg_filter.errors import ExitCode
+
+
+def test_help_explains_threshold_direction_and_exit_codes():
+    result = xdg("--help")
+    assert result.exit_code == 0
+    text = " ".join(result.stdout.split())
+    assert "p(match) < --threshold" in text
+    assert "a HIGHER threshold removes MORE pairs" in text
+    assert "6 database locked" in text
+
+
+def test_json_report_has_the_documented_schema(synthetic, scores_file, tmp_path):
+    code, out = xdg_json(
+        synthetic.database, "--scores", scores_file, "--then-map", "--output", tmp_path / "m"
+    )
+    assert code == 0
+    for key in (
+        "database",
+        "scorer",
+        "threshold",
+        "min_inliers",
+        "dry_run",
+        "remove_mode",
+        "pairs",
+        "removed",
+        "graph",
+        "mapping",
+        "timings",
+    ):
+        assert key in out
+    assert out["scorer"] == "file" and out["threshold"] == 0.8 and out["min_inliers"] == 15
+    assert out["remove_mode"] == "tombstone" and out["dry_run"] is False
+    assert out["pairs"] == {
+        "candidates": 60,
+        "scored": 60,
+        "kept": 56,
+        "removed": 4,
+        "below_min_inliers": 0,
+        "unverified": 0,
+        "unscored": 0,
+    }
+    removed = {frozenset((r["image1"], r["image2"])) for r in out["removed"]}
+    assert removed == synthetic.injected_set
+    assert set(out["removed"][0]) >= {"image1", "image2", "pair_id", "inliers", "p_match"}
+    assert out["graph"]["before"]["components"] == [16]
+    assert out["graph"]["after"]["components"] == [8, 8]
+    mapping = out["mapping"]
+    assert [m["registered"] for m in mapping["models"]] == [8, 8]
+    assert mapping["registered_total"] == 16 and mapping["images_total"] == 16
+    assert set(mapping["models"][0]) >= {"registered", "points", "mean_reprojection_error"}
+
+
+def test_summary_goes_to_stderr_and_json_alone_to_stdout(synthetic, scores_file):
+    result = xdg(synthetic.database, "--scores", scores_file, "--json")
+    json.loads(result.stdout)  # nothing but the object
+    assert "decision" in result.stderr and "removed 4" in result.stderr
+    assert "filtering splits a connected component of 16 images into 8 + 8" in result.stderr
+
+
+def test_quiet_prints_no_summary(synthetic, scores_file):
+    result = xdg(synthetic.database, "--scores", scores_file, "-q")
+    assert result.exit_code == 0 and "decision" not in result.stderr
+
+
+@pytest.mark.parametrize(
+    "threshold,removed", [(0.05, 0), (0.1, 0), (0.11, 4), (0.95, 4), (0.96, 60)]
+)
+def test_a_pair_is_removed_iff_its_score_is_below_the_threshold(
+    synthetic, scores_file, threshold, removed
+):
+    code, out = xdg_json(synthetic.database, "--scores", scores_file, "--dry-run", "-t", threshold)
+    assert code == 0 and out["pairs"]["removed"] == removed
+
+
+def test_pairs_below_min_inliers_are_counted_and_never_scored(synthetic, scores_file):
+    code, out = xdg_json(
+        synthetic.database, "--scores", scores_file, "--dry-run", "--min-inliers", 201
+    )
+    assert code == 0
+    assert out["pairs"]["candidates"] == 0 and out["pairs"]["below_min_inliers"] == 60
+
+
+def test_scores_out_round_trips_through_scores(synthetic, scores_file, tmp_path):
+    exported = tmp_path / "exported.tsv"
+    code, first = xdg_json(
+        synthetic.database, "--scores", scores_file, "--dry-run", "--scores-out", exported
+    )
+    assert code == 0
+    header, *lines = exported.read_text().splitlines()
+    assert header.split("\t") == ["image1", "image2", "p_match", "inliers", "pair_id"]
+    assert len(lines) == 60
+    code, second = xdg_json(synthetic.database, "--scores", exported, "--dry-run")
+    assert code == 0 and second["removed"] == first["removed"]
+
+
+def test_pairs_out_writes_kept_and_removed_lists(synthetic, scores_file, tmp_path):
+    prefix = tmp_path / "pairs"
+    assert (
+        xdg(
+            synthetic.database, "--scores", scores_file, "--dry-run", "--pairs-out", prefix
+        ).exit_code
+        == 0
+    )
+    kept = (tmp_path / "pairs.kept.txt").read_text().splitlines()
+    removed = (tmp_path / "pairs.removed.txt").read_text().splitlines()
+    assert len(kept) == 56 and len(removed) == 4
+    assert {frozenset(line.split(" ")) for line in removed} == synthetic.injected_set
+
+
+def test_unknown_image_names_in_a_score_file_are_an_error_listing_them(synthetic, scores_file):
+    with open(scores_file, "a") as f:
+        f.write("ghost.png\tA_camera000001_frame000000.png\t0.5\n")
+    before = file_hash(synthetic.database)
+    result = xdg(synthetic.database, "--scores", scores_file)
+    assert result.exit_code == ExitCode.SCORES
+    assert "ghost.png" in result.stderr and "not in the database" in result.stderr
+    assert file_hash(synthetic.database) == before
+
+
+def test_candidates_missing_from_the_score_file_are_an_error_listing_them(synthetic, scores_file):
+    lines = scores_file.read_text().splitlines()
+    scores_file.write_text("\n".join(lines[:-2]) + "\n")
+    result = xdg(synthetic.database, "--scores", scores_file)
+    assert result.exit_code == ExitCode.SCORES
+    assert "2 of 60 candidate pairs have no score" in result.stderr
+    name1, name2 = lines[-1].split("\t")[:2]
+    assert f"{name1} {name2}" in result.stderr or f"{name2} {name1}" in result.stderr
+
+
+def test_conflicting_scores_for_one_pair_are_an_error(synthetic, scores_file):
+    a, b, _ = scores_file.read_text().splitlines()[1].split("\t")
+    with open(scores_file, "a") as f:
+        f.write(f"{b}\t{a}\t0.01\n")
+    result = xdg(synthetic.database, "--scores", scores_file)
+    assert result.exit_code == ExitCode.SCORES and "scored" in result.stderr
+
+
+def test_a_score_file_for_another_database_is_caught_by_its_pair_ids(
+    synthetic, scores_file, tmp_path
+):
+    exported = tmp_path / "e.tsv"
+    xdg(synthetic.database, "--scores", scores_file, "--dry-run", "--scores-out", exported)
+    header, first, *rest = exported.read_text().splitlines()
+    fields = first.split("\t")
+    fields[4] = str(int(fields[4]) + 1)
+    exported.write_text("\n".join([header, "\t".join(fields), *rest]) + "\n")
+    result = xdg(synthetic.database, "--scores", exported)
+    assert result.exit_code == ExitCode.SCORES and "another database" in result.stderr
+
+
+@pytest.mark.parametrize("bad", ["1.5", "nan", "high"])
+def test_invalid_probabilities_are_an_error_with_the_line(synthetic, scores_file, bad):
+    a, b, _ = scores_file.read_text().splitlines()[1].split("\t")
+    lines = scores_file.read_text().splitlines()
+    lines[1] = f"{a}\t{b}\t{bad}"
+    scores_file.write_text("\n".join(lines) + "\n")
+    result = xdg(synthetic.database, "--scores", scores_file)
+    assert result.exit_code == ExitCode.SCORES and f"{scores_file}:2" in result.stderr
+
+
+def test_missing_score_file_is_an_error(synthetic, tmp_path):
+    result = xdg(synthetic.database, "--scores", tmp_path / "none.tsv")
+    assert result.exit_code == ExitCode.SCORES
+
+
+@pytest.mark.parametrize(
+    "setup,code",
+    [
+        ("missing", ExitCode.DATABASE_MISSING),
+        ("text", ExitCode.NOT_SQLITE),
+        ("other_sqlite", ExitCode.NOT_COLMAP),
+        ("read_only", ExitCode.DATABASE_READ_ONLY),
+    ],
+)
+def test_bad_databases_give_distinct_exit_codes_in_a_real_process(
+    synthetic, scores_file, tmp_path, setup, code
+):
+    path = synthetic.database
+    if setup == "missing":
+        path = tmp_path / "missing.db"
+    elif setup == "text":
+        path = tmp_path / "t.db"
+        path.write_text("hello")
+    elif setup == "other_sqlite":
+        path = tmp_path / "o.db"
+        sqlite3.connect(path).execute("CREATE TABLE t (x)").connection.commit()
+    elif setup == "read_only":
+        os.chmod(path, 0o444)
+    result = xdg_process(path, "--scores", scores_file)
+    assert result.returncode == code, result.stderr
+    assert result.stderr.startswith("xdg-filter: error: ")
+    assert "Traceback" not in result.stderr
+
+
+def test_read_only_database_can_still_be_dry_run(synthetic, scores_file):
+    os.chmod(synthetic.database, 0o444)
+    result = xdg(synthetic.database, "--scores", scores_file, "--dry-run")
+    assert result.exit_code == 0
+
+
+def test_locked_database_gives_its_exit_code_and_is_unchanged(synthetic, scores_file):
+    before = row_hashes(synthetic.database)
+    holder = hold_write_lock(synthetic.database)
+    try:
+        result = xdg_process(synthetic.database, "--scores", scores_file, "--lock-timeout", "0.2")
+    finally:
+        holder.kill()
+        holder.wait()
+    assert result.returncode == ExitCode.DATABASE_LOCKED
+    assert "locked by another process" in result.stderr
+    assert row_hashes(synthetic.database) == before
+
+
+def test_missing_image_folder_is_an_error(synthetic, scores_file, tmp_path):
+    result = xdg(synthetic.database, "--scores", scores_file, "--images", tmp_path / "no-images")
+    assert result.exit_code == ExitCode.IMAGES and "no-images" in result.stderr
+
+
+@pytest.mark.parametrize(
+    "args",
+    [["--delete-matches"], ["--compare"], ["--force"], ["--resolution", "500"], ["-t", "1.5"]],
+)
+def test_inconsistent_options_are_usage_errors(synthetic, scores_file, args):
+    before = file_hash(synthetic.database)
+    result = xdg(synthetic.database, "--scores", scores_file, *args)
+    assert result.exit_code == ExitCode.USAGE
+    assert file_hash(synthetic.database) == before
+
+
+def test_compare_maps_the_unfiltered_graph_on_a_copy(synthetic, scores_file, tmp_path):
+    code, out = xdg_json(
+        synthetic.database,
+        "--scores",
+        scores_file,
+        "--then-map",
+        "--compare",
+        "--output",
+        tmp_path / "m",
+    )
+    assert code == 0
+    assert [m["registered"] for m in out["mapping_unfiltered"]["models"]] == [16]
+    assert [m["registered"] for m in out["mapping"]["models"]] == [8, 8]
+
+
+def test_global_mapper_maps_the_filtered_database(synthetic, scores_file, tmp_path):
+    code, out = xdg_json(
+        synthetic.database,
+        "--scores",
+        scores_file,
+        "--then-map",
+        "--mapper",
+        "global",
+        "--output",
+        tmp_path / "g",
+    )
+    assert code == 0 and out["mapping"]["mapper"] == "global"
+    assert sorted(m["registered"] for m in out["mapping"]["models"]) == [8, 8]
+
+
+def test_mapping_is_deterministic_with_a_seed(synthetic, scores_file, tmp_path):
+    runs = []
+    for k in range(2):
+        code, out = xdg_json(
+            synthetic.database,
+            "--scores",
+            scores_file,
+            "--dry-run",
+            "--then-map",
+            "--seed",
+            3,
+            "--output",
+            tmp_path / f"m{k}",
+        )
+        runs.append(
+            [
+                (m["registered"], m["points"], m["mean_reprojection_error"])
+                for m in out["mapping"]["models"]
+            ]
+        )
+    assert runs[0] == runs[1]
+
+
+def test_nothing_to_remove_writes_no_undo_run(synthetic, scores_file):
+    code, out = xdg_json(synthetic.database, "--scores", scores_file, "-t", "0.05")
+    assert code == 0 and out["pairs"]["removed"] == 0 and out["edit"] is None
+
+
+def test_paths_with_spaces_and_non_ascii_work_end_to_end(tmp_path):
+    from synthetic import build_synthetic_doppelgangers
+
+    scene = build_synthetic_doppelgangers(tmp_path / "my scans ü", name="data base ✓.db")
+    scores = known_answer_scores(scene, tmp_path / "my scans ü" / "scores ü.tsv")
+    before = row_hashes(scene.database)
+    result = xdg_process(scene.database, "--scores", scores, "--then-map", "--json")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert out["pairs"]["removed"] == 4
+    assert (scene.database.parent / "sparse-xdg" / "0").is_dir()
+    assert xdg_process(scene.database, "--undo").returncode == 0
+    assert row_hashes(scene.database) == before
