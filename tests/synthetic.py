@@ -104,3 +104,17 @@ def row_hashes(database: Path) -> dict[str, dict[int, str]]:
 
 def file_hash(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def known_answer_scores(scene: SyntheticDoppelgangers, path: Path, dop: float = 0.1) -> Path:
+    """A score file: p=dop for the injected pairs, 0.95 for every other verified pair."""
+    conn = connect(scene.database, writable=False, lock_timeout=1.0)
+    names = dict(conn.execute("SELECT image_id, name FROM images"))
+    lines = ["image1\timage2\tp_match"]
+    for (pair_id,) in conn.execute("SELECT pair_id FROM two_view_geometries WHERE rows > 0"):
+        a, b = names[pair_id // 2147483647], names[pair_id % 2147483647]
+        p = dop if frozenset((a, b)) in scene.injected_set else 0.95
+        lines.append(f"{a}\t{b}\t{p}")
+    conn.close()
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path

@@ -9,8 +9,7 @@ import sqlite3
 import pytest
 from clirun import xdg, xdg_json, xdg_process
 from colmap.test_database import hold_write_lock
-from conftest import known_answer_scores
-from synthetic import file_hash, row_hashes
+from synthetic import file_hash, known_answer_scores, row_hashes
 
 from xdg_filter.errors import ExitCode
 

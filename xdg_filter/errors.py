@@ -21,6 +21,7 @@ class ExitCode(IntEnum):
     UNDO = 10  # nothing to undo, or the database changed since the run being undone
     WEIGHTS = 11  # model weights missing or not loadable
     MAPPING = 12  # the mapper failed
+    EVALUATION = 13  # evaluation input that cannot be used (labels, models)
     INTERRUPTED = 130
 
 

@@ -48,6 +48,8 @@ class EditResult:
     run_id: int
     undo_log: Path
     pairs: int
+    seconds_undo_log: float = 0.0  # step 1: rows copied into the log and synced
+    seconds_edit: float = 0.0  # step 2: the database transaction
 
 
 @dataclass(frozen=True)
@@ -85,7 +87,9 @@ def apply_edit(
         conn.execute("CREATE TEMP TABLE IF NOT EXISTS edit_pairs (pair_id INTEGER PRIMARY KEY)")
         conn.execute("DELETE FROM temp.edit_pairs")
         conn.executemany("INSERT INTO temp.edit_pairs VALUES (?)", ((p.pair_id,) for p in removed))
+        clock = time.perf_counter()
         run_id = log.record_run(removed, p_match, mode, tables, run_info or {})
+        seconds_undo_log = time.perf_counter() - clock
         fault_point("after-undo-log")
         try:
             with write_transaction(db):
@@ -102,7 +106,8 @@ def apply_edit(
             raise
         fault_point("after-edit")
         log.set_state(run_id, "applied")
-        return EditResult(run_id, log.path, len(removed))
+        seconds_edit = time.perf_counter() - clock - seconds_undo_log
+        return EditResult(run_id, log.path, len(removed), seconds_undo_log, seconds_edit)
     except sqlite3.OperationalError as err:
         raise classify_sqlite_error(err, db.path) from err
     finally:
