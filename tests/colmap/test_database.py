@@ -168,3 +168,27 @@ def test_paths_with_spaces_and_non_ascii_open(tmp_path, folder):
     scene = build_synthetic_doppelgangers(tmp_path / folder, name="my data base.db")
     with ColmapDatabase.open(scene.database, writable=True) as db:
         assert len(db.list_pairs().candidates) == 60
+
+
+def test_geometry_keypoint_and_camera_readers_agree_with_pycolmap(synthetic):
+    import numpy as np
+
+    with ColmapDatabase.open(synthetic.database, writable=False) as db:
+        rows = list(db.iter_two_view_geometries())
+        some = list(db.iter_two_view_geometries([r.pair_id for r in rows[:5]], batch=2))
+        keypoints = db.read_keypoints()
+        cameras = db.read_cameras()
+        image_cameras = db.image_cameras()
+    assert [r.pair_id for r in some] == [r.pair_id for r in rows[:5]]
+    with pycolmap.Database.open(str(synthetic.database)) as pdb:
+        for row in rows[:5]:
+            g = pdb.read_two_view_geometry(*pycolmap.pair_id_to_image_pair(row.pair_id))
+            assert np.array_equal(g.inlier_matches, row.inlier_matches)
+            assert np.allclose(g.F, row.F) and row.config == int(g.config)
+        for image in pdb.read_all_images():
+            assert np.array_equal(
+                pdb.read_keypoints(image.image_id)[:, :2], keypoints[image.image_id]
+            )
+            camera = pdb.read_camera(image.camera_id)
+            assert image_cameras[image.image_id] == image.camera_id
+            assert np.allclose(cameras[image.camera_id].params, camera.params)

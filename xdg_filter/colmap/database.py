@@ -12,9 +12,12 @@ from __future__ import annotations
 
 import os
 import sqlite3
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
+
+import numpy as np
 
 from xdg_filter.errors import DatabaseError, ExitCode
 
@@ -157,12 +160,97 @@ class ColmapDatabase:
         ).fetchone()
         return PairListing(candidates, below, unverified, matched_only)
 
-    def read_inlier_matches(self, pair_id: int) -> tuple[int, int, bytes | None]:
-        """(rows, cols, data) of one pair's verified inliers (``data`` is uint32 pairs)."""
-        row = self.connection.execute(
-            "SELECT rows, cols, data FROM two_view_geometries WHERE pair_id = ?", (pair_id,)
-        ).fetchone()
-        return row if row is not None else (0, 2, None)
+    def iter_two_view_geometries(
+        self, pair_ids: Iterable[int] | None = None, batch: int = 10000
+    ) -> Iterator[TwoViewGeometryRow]:
+        """Verified inliers and stored geometry, pair by pair (all pairs with inliers if None).
+
+        Streams in batches, so a database with 50 million inlier matches never sits in memory.
+        """
+        columns = set(self.columns["two_view_geometries"])
+        pose = "qvec, tvec" if {"qvec", "tvec"} <= columns else "NULL, NULL"
+        query = (
+            f"SELECT pair_id, rows, cols, data, config, F, E, H, {pose} FROM two_view_geometries"
+        )
+        if pair_ids is None:
+            chunks: Iterable[list[int] | None] = [None]
+        else:
+            ids = sorted(set(pair_ids))
+            chunks = (ids[k : k + batch] for k in range(0, len(ids), batch))
+        for chunk in chunks:
+            if chunk is None:
+                cursor = self.connection.execute(query + " WHERE rows > 0 ORDER BY pair_id")
+            else:
+                marks = ",".join("?" * len(chunk))
+                cursor = self.connection.execute(
+                    query + f" WHERE pair_id IN ({marks}) ORDER BY pair_id", chunk
+                )
+            while rows := cursor.fetchmany(batch):
+                for pair_id, n, cols, data, config, F, E, H, qvec, tvec in rows:  # noqa: N806
+                    yield TwoViewGeometryRow(
+                        pair_id=pair_id,
+                        inlier_matches=blob_array(data, np.uint32, (n, cols)),
+                        config=config,
+                        F=blob_array(F, np.float64, (3, 3)),
+                        E=blob_array(E, np.float64, (3, 3)),
+                        H=blob_array(H, np.float64, (3, 3)),
+                        qvec=blob_array(qvec, np.float64, (4,)),
+                        tvec=blob_array(tvec, np.float64, (3,)),
+                    )
+
+    def read_keypoints(self, image_ids: Iterable[int] | None = None) -> dict[int, np.ndarray]:
+        """image_id -> (N, 2) float32 keypoint positions (x, y) in pixels."""
+        query = "SELECT image_id, rows, cols, data FROM keypoints"
+        rows = self.connection.execute(query).fetchall()
+        wanted = None if image_ids is None else set(image_ids)
+        keypoints = {}
+        for image_id, n, cols, data in rows:
+            if wanted is None or image_id in wanted:
+                array = blob_array(data, np.float32, (n, cols))
+                keypoints[image_id] = (
+                    np.zeros((0, 2), np.float32) if array is None else array[:, :2].copy()
+                )
+        return keypoints
+
+    def read_cameras(self) -> dict[int, CameraRow]:
+        """camera_id -> model id, width, height, params (float64)."""
+        return {
+            camera_id: CameraRow(model, width, height, np.frombuffer(params, np.float64).copy())
+            for camera_id, model, width, height, params in self.connection.execute(
+                "SELECT camera_id, model, width, height, params FROM cameras"
+            )
+        }
+
+    def image_cameras(self) -> dict[int, int]:
+        """image_id -> camera_id."""
+        return dict(self.connection.execute("SELECT image_id, camera_id FROM images"))
+
+
+class TwoViewGeometryRow(NamedTuple):
+    """One two_view_geometries row decoded; absent geometry is None."""
+
+    pair_id: int
+    inlier_matches: np.ndarray | None  # (M, 2) uint32 keypoint indices into image1, image2
+    config: int
+    F: np.ndarray | None  # noqa: N815 - COLMAP's names
+    E: np.ndarray | None  # noqa: N815
+    H: np.ndarray | None  # noqa: N815
+    qvec: np.ndarray | None  # cam2_from_cam1 rotation (w, x, y, z)
+    tvec: np.ndarray | None
+
+
+class CameraRow(NamedTuple):
+    model: int  # COLMAP CameraModelId (0 SIMPLE_PINHOLE, 1 PINHOLE, 2 SIMPLE_RADIAL, ...)
+    width: int
+    height: int
+    params: np.ndarray
+
+
+def blob_array(blob: bytes | None, dtype, shape: tuple[int, ...]) -> np.ndarray | None:
+    """A COLMAP blob as a numpy array (row-major), or None for NULL / empty."""
+    if blob is None or len(blob) == 0:
+        return None
+    return np.frombuffer(blob, dtype=dtype).reshape(shape)
 
 
 def table_columns(connection: sqlite3.Connection, table: str) -> list[str]:
