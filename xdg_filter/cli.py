@@ -9,10 +9,19 @@ from pathlib import Path
 import click
 
 from xdg_filter import __version__
+from xdg_filter.cli_evaluate import evaluate
 from xdg_filter.colmap.edit import RemoveMode
 from xdg_filter.colmap.mapping import MAPPERS
 from xdg_filter.errors import ExitCode, XdgFilterError
-from xdg_filter.pipeline import DEFAULT_MIN_INLIERS, DEFAULT_THRESHOLD, FilterOptions, run, undo
+from xdg_filter.evaluate.sweep import format_sweep_table
+from xdg_filter.pipeline import (
+    DEFAULT_MIN_INLIERS,
+    DEFAULT_THRESHOLD,
+    FilterOptions,
+    run,
+    sweep,
+    undo,
+)
 from xdg_filter.scorers import SCORER_NAMES, ScorerOptions, make_scorer
 
 FILTER_HELP = f"""Remove doppelganger pairs from a COLMAP database before mapping.
@@ -34,7 +43,7 @@ The summary goes to stderr; --json prints one JSON object on stdout. Exit codes:
 7 read-only, 8 image problem, 9 score file problem, 10 undo refused, 11 weights, 12 mapper
 failed, 130 interrupted (nothing is edited before the atomic edit step).
 
-Other commands: demo, weights (run `xdg-filter COMMAND --help`).
+Other commands: demo, evaluate pairs, evaluate model, weights (`xdg-filter COMMAND --help`).
 """
 
 
@@ -130,6 +139,17 @@ def main() -> None:
     "--pairs-out",
     metavar="PREFIX",
     help="Write PREFIX.kept.txt and PREFIX.removed.txt, one 'name0 name1' line per candidate (hloc / colmap matches_importer format).",
+)
+@click.option(
+    "--graph-png",
+    type=click.Path(path_type=Path),
+    help="Draw the match graph: kept pairs grey, removed pairs red, components after filtering coloured.",
+)
+@click.option(
+    "--sweep",
+    "do_sweep",
+    is_flag=True,
+    help="Print, for thresholds 0.05 ... 0.95, how many pairs would be removed and the components left; edits nothing.",
 )
 @click.option(
     "--then-map",
@@ -234,6 +254,7 @@ def filter_command(database, **kw) -> None:
             dry_run=kw["dry_run"],
             scores_out=kw["scores_out"],
             pairs_out=kw["pairs_out"],
+            graph_png=kw["graph_png"],
             then_map=kw["then_map"],
             output=kw["output"],
             mapper=kw["mapper"],
@@ -251,6 +272,22 @@ def filter_command(database, **kw) -> None:
             resolution=kw["resolution"],
             skip_unreadable=kw["skip_unreadable"],
         )
+        if kw["do_sweep"]:
+            scorer_name, rows = sweep(options, lambda: make_scorer(kw["scorer"], scorer_options))
+            if not quiet:
+                click.echo(
+                    f"xdg-filter: {database} ({scorer_name}): what each threshold would remove",
+                    err=True,
+                )
+                click.echo(format_sweep_table(rows), err=True)
+            if as_json:
+                payload = {
+                    "database": str(database),
+                    "scorer": scorer_name,
+                    "min_inliers": options.min_inliers,
+                }
+                click.echo(json.dumps({**payload, "sweep": [r.to_json() for r in rows]}, indent=2))
+            return
         report = run(
             options,
             lambda: make_scorer(kw["scorer"], scorer_options),
@@ -280,10 +317,15 @@ def check_usage(kw: dict) -> None:
         usage("--delete-matches needs --remove-mode delete")
     if kw["compare"] and not kw["then_map"]:
         usage("--compare needs --then-map")
+    if kw["do_sweep"] and (kw["do_undo"] or kw["then_map"]):
+        usage("--sweep only reports; it cannot be combined with --undo or --then-map")
     if kw["force"] and not kw["do_undo"]:
         usage("--force only applies to --undo")
     if kw["resolution"] % 14:
         usage(f"--resolution must be a multiple of 14 (the ViT patch size), got {kw['resolution']}")
+
+
+main.add_command(evaluate)
 
 
 if __name__ == "__main__":

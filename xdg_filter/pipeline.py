@@ -37,6 +37,7 @@ class FilterOptions:
     dry_run: bool = False
     scores_out: Path | None = None
     pairs_out: str | None = None
+    graph_png: Path | None = None
     then_map: bool = False
     output: Path | None = None
     mapper: str = "incremental"
@@ -218,6 +219,21 @@ def check_scores(candidates, p_match: dict[int, float], unscored: dict[int, str]
 
 
 def write_outputs(options: FilterOptions, report: Report) -> None:
+    if options.graph_png is not None:
+        from xdg_filter.evaluate.plots import draw_match_graph
+
+        removed = {p.pair_id for p in report.removed}
+        edges = {True: [], False: []}
+        for c in report.listing.candidates:
+            edges[c.pair_id in removed].append((c.image_id1, c.image_id2))
+        draw_match_graph(
+            list(report.image_names),
+            edges[False],
+            edges[True],
+            options.graph_png,
+            names=report.image_names,
+        )
+        report.outputs["graph_png"] = str(options.graph_png)
     if options.scores_out is not None:
         write_scores(options.scores_out, report.listing.candidates, report.p_match)
         report.outputs["scores"] = str(options.scores_out)
@@ -240,10 +256,35 @@ def write_outputs(options: FilterOptions, report: Report) -> None:
         report.outputs["pairs_removed"] = str(removed_path)
 
 
+def sweep(options: FilterOptions, scorer: Scorer | Callable[[], Scorer], taus=None):
+    """For tau over a grid: how many pairs would go, and the components left. No edit."""
+    from xdg_filter.evaluate.sweep import DEFAULT_TAUS, sweep_thresholds
+
+    check_image_folder(options.images)
+    with ColmapDatabase.open(options.database, writable=False) as db:
+        listing = db.list_pairs(options.min_inliers)
+        image_names = db.image_names()
+    if not isinstance(scorer, Scorer):
+        scorer = scorer()
+    scores = scorer.score(
+        ScoringInputs(listing.candidates, options.database, options.images, image_names)
+    )
+    check_scores(listing.candidates, scores.p_match, scores.unscored)
+    scored = [c for c in listing.candidates if c.pair_id in scores.p_match]
+    unscored = [c for c in listing.candidates if c.pair_id not in scores.p_match]
+    return scorer.name, sweep_thresholds(
+        list(image_names),
+        [(c.image_id1, c.image_id2) for c in scored],
+        [scores.p_match[c.pair_id] for c in scored],
+        taus=DEFAULT_TAUS if taus is None else taus,
+        always_kept=[(c.image_id1, c.image_id2) for c in unscored],
+    )
+
+
 def undo(database: Path, *, force: bool = False, lock_timeout: float = 5.0):
     """Restore the pairs of the latest run on ``database``."""
     with ColmapDatabase.open(database, writable=True, lock_timeout=lock_timeout) as db:
         return undo_latest(db, force=force)
 
 
-__all__ = ["FilterOptions", "run", "undo", "decide", "MappingResult"]
+__all__ = ["FilterOptions", "run", "sweep", "undo", "decide", "MappingResult"]
