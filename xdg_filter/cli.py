@@ -262,6 +262,7 @@ def filter_command(database, **kw) -> None:
             num_threads=kw["num_threads"],
             seed=kw["seed"],
             verbose=kw["verbose"],
+            progress=not quiet,
             lock_timeout=kw["lock_timeout"],
         )
         scorer_options = ScorerOptions(

@@ -45,6 +45,7 @@ class FilterOptions:
     num_threads: int = -1
     seed: int = 0
     verbose: bool = False
+    progress: bool = True  # tqdm bars on stderr (shown only on a terminal)
     lock_timeout: float = 5.0
     run_info: dict = field(default_factory=dict)
 
@@ -196,6 +197,7 @@ def map_database(options, report: Report, unfiltered_copy: Path | None, progress
         seed=options.seed,
         min_num_matches=options.min_inliers,
         verbose=options.verbose,
+        progress=options.progress,
     )
     progress(f"mapping the filtered database ({options.mapper}) into {output}")
     report.mapping = run_mapping(filtered, options.images, output, **common)

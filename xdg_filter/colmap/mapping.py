@@ -13,6 +13,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from tqdm import tqdm
+
 from xdg_filter.colmap.database import connect
 from xdg_filter.errors import MappingError
 
@@ -112,6 +114,7 @@ def run_mapping(
     seed: int = 0,
     min_num_matches: int = 15,
     verbose: bool = False,
+    progress: bool = True,
 ) -> MappingResult:
     """Map ``database`` into ``output/<k>/`` and summarise every model."""
     import pycolmap
@@ -133,9 +136,22 @@ def run_mapping(
                     min_num_matches=min_num_matches,
                     extract_colors=images is not None,
                 )
-                models = pycolmap.incremental_mapping(
-                    str(database), image_path, str(output), options=options
-                )
+                with tqdm(
+                    total=images_total,
+                    desc="mapping",
+                    unit="image",
+                    disable=None if progress else True,
+                    leave=False,
+                ) as bar:
+                    # Called once per registered image (in every model); raising here, as
+                    # Ctrl-C does, stops the mapper cleanly.
+                    models = pycolmap.incremental_mapping(
+                        str(database),
+                        image_path,
+                        str(output),
+                        options=options,
+                        next_image_callback=lambda: bar.update(1),
+                    )
             else:
                 options = pycolmap.GlobalPipelineOptions(
                     num_threads=num_threads, random_seed=seed, min_num_matches=min_num_matches
