@@ -137,10 +137,11 @@ class FileScorer:
 
     name = "file"
 
-    def __init__(self, paths: Sequence[Path]):
+    def __init__(self, paths: Sequence[Path], note: str = ""):
         if not paths:
             raise ScoresError("--scorer file needs at least one --scores FILE")
         self.paths = [Path(p) for p in paths]
+        self.note = note or ", ".join(map(str, self.paths))
 
     def score(self, inputs: ScoringInputs) -> PairScores:
         lines = [line for path in self.paths for line in read_score_lines(path)]
