@@ -1,7 +1,7 @@
 """xdg-filter: remove doppelganger pairs from a COLMAP match graph before mapping.
 
 The public API: :func:`filter_database` (one filter run), :func:`undo`, the scorers, and
-(with torch) ``XDGClassifier``.
+``XDGClassifier`` (the pure-torch model).
 """
 
 from __future__ import annotations
@@ -13,7 +13,18 @@ from xdg_filter.pipeline import FilterOptions, undo  # noqa: E402
 from xdg_filter.pipeline import run as filter_database  # noqa: E402
 from xdg_filter.scorers import FileScorer, PairScores, Scorer, ScoringInputs  # noqa: E402
 
+
+def __getattr__(name: str):
+    # XDGClassifier pulls in torch (1.5 s); import it only when asked for.
+    if name == "XDGClassifier":
+        from xdg_filter.model.xdg import XDGClassifier
+
+        return XDGClassifier
+    raise AttributeError(f"module 'xdg_filter' has no attribute {name!r}")
+
+
 __all__ = [
+    "XDGClassifier",
     "FilterOptions",
     "RemoveMode",
     "filter_database",

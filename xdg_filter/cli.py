@@ -82,7 +82,7 @@ def main() -> None:
     type=click.Choice(SCORER_NAMES),
     default="auto",
     show_default=True,
-    help="auto: --scores files when given, else XDG when its weights are found.",
+    help="auto: --scores files when given, else XDG when its weights are found, else the weight-free geometric scorer (reads only the database).",
 )
 @click.option(
     "--scores",
@@ -202,6 +202,13 @@ def main() -> None:
     help="XDG input size (square, a multiple of 14).",
 )
 @click.option(
+    "--dtype",
+    type=click.Choice(["auto", "fp32", "bf16", "fp16"]),
+    default="auto",
+    show_default=True,
+    help="XDG compute precision (auto: bf16 on CUDA, fp16 before Ampere, fp32 on CPU).",
+)
+@click.option(
     "--skip-unreadable",
     is_flag=True,
     help="Keep pairs whose images cannot be read (listed in the report) instead of stopping.",
@@ -272,6 +279,7 @@ def filter_command(database, **kw) -> None:
             batch_size=kw["batch_size"],
             resolution=kw["resolution"],
             skip_unreadable=kw["skip_unreadable"],
+            dtype=kw["dtype"],
         )
         if kw["do_sweep"]:
             scorer_name, rows = sweep(options, lambda: make_scorer(kw["scorer"], scorer_options))
@@ -372,6 +380,33 @@ def demo_command(folder, seed, as_json, quiet) -> None:
     click.echo(
         "demo: repaired: the fold is gone" + (f"; files in {folder}" if folder else ""), err=True
     )
+
+
+@main.command("weights")
+@click.option(
+    "--weights",
+    type=click.Path(path_type=Path),
+    help="Check this checkpoint instead of the default search.",
+)
+@click.option(
+    "--download",
+    is_flag=True,
+    help="Download xdg.pth from the Hugging Face hub into the user cache (needs network and `pip install huggingface_hub`).",
+)
+def weights_command(weights, download) -> None:
+    """Where the XDG weights are looked for, what was found, and how to get them.
+
+    Order: --weights PATH, then $XDG_FILTER_WEIGHTS, then ~/.cache/xdg-filter/xdg.pth.
+    """
+    from xdg_filter.model.weights import describe_weights, download_weights
+
+    try:
+        if download:
+            path = download_weights()
+            click.echo(f"xdg-filter: downloaded {path}", err=True)
+        click.echo(describe_weights(weights))
+    except XdgFilterError as err:
+        fail(err)
 
 
 main.add_command(evaluate)

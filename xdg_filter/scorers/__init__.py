@@ -10,7 +10,7 @@ from xdg_filter.errors import ScoresError
 from xdg_filter.scorers.base import PairScores, Scorer, ScoringInputs
 from xdg_filter.scorers.file import FileScorer
 
-SCORER_NAMES = ("auto", "file", "xdg")
+SCORER_NAMES = ("auto", "xdg", "geometric", "file")
 
 
 @dataclass
@@ -23,24 +23,35 @@ class ScorerOptions:
     batch_size: int | None = None
     resolution: int = 560
     skip_unreadable: bool = False
+    dtype: str = "auto"
     extra: dict = field(default_factory=dict)
 
 
 def make_scorer(name: str, options: ScorerOptions) -> Scorer:
-    """``auto``: the score files when given, else XDG when its weights resolve."""
+    """``auto``: the score files when given, else XDG when its weights are found, else the
+    weight-free geometric scorer."""
     if name not in SCORER_NAMES:
         raise ScoresError(f"unknown scorer {name!r}; choose one of {', '.join(SCORER_NAMES)}")
     if name == "file" or (name == "auto" and options.scores):
         return FileScorer(options.scores)
     if options.scores:
         raise ScoresError(f"--scores files are only read by --scorer file (not {name})")
-    return make_xdg_scorer(options, required=name == "xdg")
+    if name == "geometric" or (name == "auto" and not xdg_weights_found(options)):
+        from xdg_filter.scorers.geometric import GeometricScorer
 
-
-def make_xdg_scorer(options: ScorerOptions, required: bool) -> Scorer:
+        scorer = GeometricScorer()
+        if name == "auto":
+            scorer.note = f"no XDG weights found (see `xdg-filter weights`); {scorer.note}"
+        return scorer
     from xdg_filter.scorers.xdg import XDGScorer  # torch: imported only when needed
 
-    return XDGScorer.from_options(options, required=required)
+    return XDGScorer.from_options(options, required=True)
+
+
+def xdg_weights_found(options: ScorerOptions) -> bool:
+    from xdg_filter.model.weights import find_weights
+
+    return find_weights(options.weights) is not None
 
 
 __all__ = ["PairScores", "Scorer", "ScoringInputs", "ScorerOptions", "FileScorer", "make_scorer"]

@@ -1,0 +1,119 @@
+"""The reference 'resize' preprocessing, against an independent step-by-step computation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image, ImageOps
+
+from xdg_filter.errors import ImageError
+from xdg_filter.model.preprocess import check_resolution, load_image, read_rgb, to_tensor
+
+R = 112
+
+
+def save(path, width: int, height: int, mode="RGB", seed=0, **kwargs):
+    rng = np.random.default_rng(seed)
+    pixels = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    # Smooth structure plus noise, so resampling filters differ visibly.
+    pixels[..., 0] = np.linspace(0, 255, width, dtype=np.uint8)[None, :]
+    Image.fromarray(pixels).convert(mode).save(path, **kwargs)
+    return path
+
+
+def by_hand(path, size: int) -> np.ndarray:
+    """The addendum's steps, written out with PIL calls only."""
+    image = ImageOps.exif_transpose(Image.open(path)).convert("RGB")
+    w, h = image.size
+    s = size / max(h, w)
+    first = (int(round(w * s)), int(round(h * s)))
+    if first != (w, h):
+        shrink = first[0] < w or first[1] < h
+        image = image.resize(first, Image.LANCZOS if shrink else Image.BICUBIC)
+    if image.size != (size, size):
+        shrink = size < image.size[0] or size < image.size[1]
+        image = image.resize((size, size), Image.LANCZOS if shrink else Image.BICUBIC)
+    return np.asarray(image)
+
+
+@pytest.mark.parametrize(
+    ("width", "height"),
+    [(160, 120), (120, 160), (333, 101), (40, 30), (30, 70), (R, R), (R, 50)],
+    ids=["4:3", "3:4", "wide", "upscaled", "upscaled-tall", "exact", "short-side-only"],
+)
+def test_resize_matches_the_reference_steps(tmp_path, width, height):
+    path = save(tmp_path / "image.png", width, height)
+    out = load_image(path, R)
+    assert out.shape == (R, R, 3) and out.dtype == np.uint8
+    np.testing.assert_array_equal(out, by_hand(path, R))
+
+
+def test_a_4_3_photo_shrinks_with_lanczos_then_stretches_with_bicubic(tmp_path):
+    path = save(tmp_path / "image.png", 160, 120)
+    image = Image.open(path).convert("RGB")
+    first = image.resize((112, 84), Image.LANCZOS)
+    expected = np.asarray(first.resize((112, 112), Image.BICUBIC))
+    np.testing.assert_array_equal(load_image(path, 112), expected)
+    wrong_filter = np.asarray(image.resize((112, 84), Image.BICUBIC).resize((112, 112)))
+    assert not np.array_equal(load_image(path, 112), wrong_filter)
+
+
+def test_an_image_already_at_the_size_is_not_resampled(tmp_path):
+    path = save(tmp_path / "image.png", R, R)
+    np.testing.assert_array_equal(load_image(path, R), np.asarray(Image.open(path)))
+
+
+def test_exif_orientation_is_applied(tmp_path):
+    exif = Image.Exif()
+    exif[0x0112] = 6  # "rotate 90 CW to display"
+    path = save(tmp_path / "photo.jpg", 160, 120, exif=exif.tobytes())
+    assert read_rgb(path).shape == (160, 120, 3)  # displayed upright: now taller than wide
+
+
+@pytest.mark.parametrize("mode", ["L", "RGBA", "P"])
+def test_grey_alpha_and_palette_images_become_rgb(tmp_path, mode):
+    path = save(tmp_path / "image.png", 60, 40, mode=mode)
+    assert read_rgb(path).shape == (40, 60, 3)
+
+
+def test_a_missing_image_is_an_error_naming_it(tmp_path):
+    with pytest.raises(ImageError, match="not found: .*absent.jpg"):
+        load_image(tmp_path / "absent.jpg")
+
+
+def test_an_unreadable_image_is_an_error_naming_it(tmp_path):
+    path = tmp_path / "broken.jpg"
+    path.write_bytes(b"\xff\xd8 this is not really a jpeg")
+    with pytest.raises(ImageError, match="cannot read image .*broken.jpg"):
+        load_image(path)
+
+
+def test_gif_images_are_refused_as_in_the_reference(tmp_path):
+    path = save(tmp_path / "anim.gif", 30, 20, mode="P")
+    with pytest.raises(ImageError, match="GIF"):
+        load_image(path)
+
+
+@pytest.mark.parametrize("resolution", [14, 112, 126, 560])
+def test_multiples_of_the_patch_size_are_accepted(resolution):
+    assert check_resolution(resolution) == resolution
+
+
+@pytest.mark.parametrize("resolution", [0, -14, 100, 561, 112.0, "560"])
+def test_other_resolutions_are_refused_clearly(resolution):
+    with pytest.raises(ValueError, match="multiple of 14|integer"):
+        check_resolution(resolution)
+
+
+def test_the_suggestion_names_the_neighbouring_multiples():
+    with pytest.raises(ValueError, match="try 98 or 112"):
+        check_resolution(100)
+
+
+def test_the_tensor_is_channels_first_in_unit_range():
+    image = np.arange(2 * 2 * 3, dtype=np.uint8).reshape(2, 2, 3) * 20
+    tensor = to_tensor(image)
+    assert tensor.shape == (3, 2, 2) and tensor.dtype == torch.float32
+    expected = torch.tensor(image[0, 1, 1] / 255, dtype=torch.float32)
+    torch.testing.assert_close(tensor[1, 0, 1], expected)

@@ -1,0 +1,91 @@
+"""The reference's 'resize' preprocessing (xtcpete/xdg ``src/utils/dataset.py``), exactly.
+
+1. Read with PIL, apply the EXIF orientation, convert to RGB uint8 (OpenCV if PIL cannot read
+   the file; GIFs are refused, as in the reference).
+2. Resize, aspect kept, so the long edge is R: ``(round(w * s), round(h * s))``, ``s = R / max``.
+3. Resize to exactly R x R: the aspect ratio is *not* kept (the model was trained on stretched
+   images).
+
+Both resizes use PIL, LANCZOS if either side shrinks, else BICUBIC, and none when the size is
+unchanged; the image is uint8 between them. PIL is needed for parity: OpenCV's Lanczos and
+bicubic kernels differ from PIL's antialiased ones. The model divides by 255 and applies the
+ImageNet normalisation itself.
+"""
+
+from __future__ import annotations
+
+import operator
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from PIL import Image, ImageOps
+
+from xdg_filter.errors import ImageError
+
+DEFAULT_RESOLUTION = 560  # the released inference config: 560 x 560 = 40 x 40 patches
+PATCH_SIZE = 14
+
+
+def check_resolution(resolution: int) -> int:
+    """``resolution`` if it is a positive multiple of the 14-pixel patch, else a ValueError."""
+    try:
+        resolution = operator.index(resolution)
+    except TypeError:
+        raise ValueError(f"resolution must be an integer, not {resolution!r}") from None
+    if resolution <= 0 or resolution % PATCH_SIZE:
+        lower = max(PATCH_SIZE, resolution // PATCH_SIZE * PATCH_SIZE)
+        raise ValueError(
+            f"resolution {resolution!r} is not a positive multiple of {PATCH_SIZE} "
+            f"(the DA3 patch size); try {lower} or {lower + PATCH_SIZE}"
+        )
+    return resolution
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """The image at ``path`` as (H, W, 3) uint8 RGB, EXIF orientation applied."""
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"image not found: {path}")
+    try:
+        with Image.open(path) as image:
+            if image.format == "GIF":
+                raise ImageError(f"GIF images are not supported: {path}")
+            return np.array(ImageOps.exif_transpose(image).convert("RGB"))
+    except ImageError:
+        raise
+    except Exception as pil_error:  # PIL cannot decode it: try OpenCV, as the reference does
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ImageError(f"cannot read image {path}: {pil_error}") from None
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def pil_resize(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H, W, 3) -> (size[1], size[0], 3) uint8; ``size`` is (width, height) as in PIL."""
+    image = np.clip(image, 0, 255).astype(np.uint8)
+    height, width = image.shape[:2]
+    if size == (width, height):
+        return image
+    shrinks = size[0] < width or size[1] < height
+    resample = Image.Resampling.LANCZOS if shrinks else Image.Resampling.BICUBIC
+    return np.array(Image.fromarray(image).resize(size, resample=resample))
+
+
+def resize_to_square(image: np.ndarray, resolution: int = DEFAULT_RESOLUTION) -> np.ndarray:
+    """(H, W, 3) uint8 -> (R, R, 3) uint8: long edge to R (aspect kept), then stretched to R x R."""
+    height, width = image.shape[:2]
+    scale = resolution / max(height, width)
+    long_edge = pil_resize(image, (int(round(width * scale)), int(round(height * scale))))
+    return pil_resize(long_edge, (resolution, resolution))
+
+
+def load_image(path: str | Path, resolution: int = DEFAULT_RESOLUTION) -> np.ndarray:
+    """The model's view of one image: (R, R, 3) uint8 RGB."""
+    return resize_to_square(read_rgb(path), check_resolution(resolution))
+
+
+def to_tensor(image: np.ndarray) -> torch.Tensor:
+    """(R, R, 3) uint8 -> (3, R, R) float32 in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255

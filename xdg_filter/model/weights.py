@@ -1,0 +1,344 @@
+"""XDG weights: where they are, how they are read, and strict loading by key.
+
+- Reading: ``torch.load(..., weights_only=True)`` always (a pickle that would run code is refused)
+  or safetensors when the optional ``safetensors`` package is installed. The state dict may sit
+  under ``dec``, ``state_dict`` or ``model``, or be the file itself; keys may carry ``module.``
+  and ``model.`` prefixes (DDP, Lightning), as the reference loaders accept.
+- Loading is strict: any missing, unexpected or mis-shaped key is an error that lists them, so
+  a renamed layer can never silently stay random.
+- Resolution: ``--weights PATH`` > ``$XDG_FILTER_WEIGHTS`` > ``~/.cache/xdg-filter/xdg.pth``
+  (``$XDG_CACHE_HOME`` honoured). The released file is ``xdg.pth`` on the Hugging Face hub
+  repository ``xtcpete/xdg``, downloadable when ``huggingface_hub`` is installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import pickle
+import zipfile
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from xdg_filter.errors import WeightsError
+
+HF_REPO_ID = "xtcpete/xdg"
+HF_FILENAME = "xdg.pth"
+HF_REVISION = "0d7703d9da5afb6b7a9d0c7178f4a5ee8e83b388"  # pinned by the reference's checkpoints.py
+WEIGHTS_ENV = "XDG_FILTER_WEIGHTS"
+LAYOUT_KEYS = ("dec", "state_dict", "model")  # in the reference loader's order
+PREFIXES = ("module.", "model.")
+DA3_MARKER = "backbone.pretrained."  # DA3 hub keys: model.backbone.pretrained.<vit key>
+_WIDTH_TO_BACKBONE = {384: "small", 768: "base", 1024: "large"}
+
+
+# --- reading files ------------------------------------------------------------------------------
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Tensor]:
+    """The flat tensor state dict in a checkpoint file (layout unwrapped, prefixes kept)."""
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f"weights file not found: {path}")
+    if _is_safetensors(path):
+        return _read_safetensors(path)
+    return unwrap_layout(_torch_load(path), path)
+
+
+def unwrap_layout(checkpoint: object, source: str | Path = "checkpoint") -> dict[str, Tensor]:
+    """Take the state dict from under ``dec``, ``state_dict`` or ``model``, or the dict itself."""
+    if isinstance(checkpoint, Mapping):
+        for key in LAYOUT_KEYS:
+            if isinstance(checkpoint.get(key), Mapping):
+                checkpoint = checkpoint[key]
+                break
+    if not isinstance(checkpoint, Mapping) or not checkpoint:
+        raise WeightsError(f"{source}: no state dict found (expected a dict of tensors)")
+    others = sorted(str(k) for k, v in checkpoint.items() if not isinstance(v, Tensor))
+    if others:
+        raise WeightsError(
+            f"{source}: not a state dict; entries that are not tensors: {_format_keys(others)}"
+        )
+    return dict(checkpoint)
+
+
+def _is_safetensors(path: Path) -> bool:
+    if path.suffix == ".safetensors":
+        return True
+    with path.open("rb") as f:
+        head = f.read(9)
+    # safetensors: an 8-byte little-endian header length, then the JSON header.
+    return len(head) == 9 and head[8:9] == b"{" and not head.startswith((b"PK", b"\x80"))
+
+
+def _read_safetensors(path: Path) -> dict[str, Tensor]:
+    try:
+        from safetensors.torch import load_file
+    except ImportError:
+        raise WeightsError(
+            f"{path} is a safetensors file; reading it needs the safetensors package "
+            "(pip install safetensors)"
+        ) from None
+    try:
+        return load_file(str(path))
+    except Exception as err:  # SafetensorError and friends: the file is damaged
+        raise WeightsError(f"cannot read {path}: corrupted safetensors file ({err})") from None
+
+
+def _torch_load(path: Path) -> object:
+    try:
+        # Lightning checkpoints pickle their hyper-parameters as an argparse.Namespace, which only
+        # sets attributes: safe to allow. Everything else that is not a tensor is refused.
+        with torch.serialization.safe_globals([argparse.Namespace]):
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        detail = _weights_only_detail(str(err))
+        if "GLOBAL" in detail:
+            raise WeightsError(
+                f"refusing to load {path}: it contains Python objects that could run code when "
+                f"unpickled ({detail}). Only plain tensor checkpoints are accepted."
+            ) from None
+        raise WeightsError(f"cannot read {path}: not a valid checkpoint ({detail})") from None
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile) as err:
+        reason = str(err).split(". ")[0] or type(err).__name__
+        raise WeightsError(f"cannot read {path}: corrupted or truncated file ({reason})") from None
+
+
+def _weights_only_detail(message: str) -> str:
+    """The one informative line of torch's long weights_only error."""
+    lines = [line.strip() for line in message.splitlines() if line.strip()]
+    for line in lines:
+        if "GLOBAL" in line or "Unsupported" in line:
+            return line
+    return lines[-1] if lines else "unreadable pickle"
+
+
+# --- strict loading -----------------------------------------------------------------------------
+
+
+def align_prefixes(state_dict: Mapping[str, Tensor], expected: Iterable[str]) -> dict[str, Tensor]:
+    """Strip ``module.`` / ``model.`` prefixes (at most 3 levels) to best match ``expected``.
+
+    Of all stripping candidates, the one sharing the most keys with ``expected`` wins; ties go to
+    the least stripped. The reference loader does the same.
+    """
+    expected = set(expected)
+    candidates = frontier = [dict(state_dict)]
+    for _ in range(3):
+        frontier = [
+            {k.removeprefix(prefix): v for k, v in candidate.items()}
+            for candidate in frontier
+            for prefix in PREFIXES
+            if any(k.startswith(prefix) for k in candidate)
+        ]
+        candidates = candidates + frontier
+    return max(candidates, key=lambda c: len(expected & c.keys()))
+
+
+def check_keys(
+    module: nn.Module, state_dict: Mapping[str, Tensor], allow_missing: Iterable[str] = ()
+) -> tuple[list[str], list[str], list[str]]:
+    """(missing, unexpected, mismatched shapes) of ``state_dict`` against ``module``."""
+    expected = module.state_dict()
+    allowed = set(allow_missing)
+    missing = sorted(set(expected) - set(state_dict) - allowed)
+    unexpected = sorted(set(state_dict) - set(expected))
+    shapes = sorted(
+        f"{k}: checkpoint {tuple(v.shape)} vs model {tuple(expected[k].shape)}"
+        for k, v in state_dict.items()
+        if k in expected and v.shape != expected[k].shape
+    )
+    return missing, unexpected, shapes
+
+
+def load_strict(module: nn.Module, state_dict: Mapping[str, Tensor], source="checkpoint") -> None:
+    """Load an XDG state dict into ``module``; any key mismatch raises, listing the keys."""
+    aligned = align_prefixes(state_dict, module.state_dict())
+    missing, unexpected, shapes = check_keys(module, aligned)
+    if missing or unexpected or shapes:
+        hint = ""
+        if any(DA3_MARKER in k for k in unexpected) and not any(".lora_" in k for k in aligned):
+            hint = "\nThis looks like a DA3 hub checkpoint: use XDGClassifier.from_da3_checkpoint."
+        raise WeightsError(_mismatch_message(source, missing, unexpected, shapes) + hint)
+    module.load_state_dict(aligned, strict=True)
+
+
+def load_da3_backbone(vit: nn.Module, state_dict: Mapping[str, Tensor], source="checkpoint"):
+    """Load an official DA3 hub checkpoint (``model.backbone.pretrained.*``) into a LoRA-wrapped
+    DA3 backbone; its heads and camera encoder/decoder are ignored, LoRA keys stay as they are.
+
+    A wrapped layer's weights move under ``.linear``: ``attn.qkv.weight`` ->
+    ``attn.qkv.linear.weight``. Every other backbone key must be present, with its shape.
+    """
+    backbone = {k.split(DA3_MARKER, 1)[1]: v for k, v in state_dict.items() if DA3_MARKER in k}
+    if not backbone:
+        raise WeightsError(f"{source}: no model.backbone.pretrained.* keys; not a DA3 checkpoint")
+    expected = vit.state_dict()
+    mapped = {}
+    for key, value in backbone.items():
+        parent, _, leaf = key.rpartition(".")
+        wrapped = f"{parent}.linear.{leaf}"
+        mapped[wrapped if key not in expected and wrapped in expected else key] = value
+    lora = [k for k in expected if ".lora_" in k]
+    missing, unexpected, shapes = check_keys(vit, mapped, allow_missing=lora)
+    if missing or unexpected or shapes:
+        raise WeightsError(_mismatch_message(source, missing, unexpected, shapes))
+    vit.load_state_dict(mapped, strict=False)
+
+
+def infer_backbone(state_dict: Mapping[str, Tensor], source="checkpoint") -> str:
+    """The DA3 size (a DA3_CONFIGS key) a checkpoint was made for, from its embedding width."""
+    for key, value in state_dict.items():
+        if key.endswith("pretrained.pos_embed") and value.ndim == 3:
+            width = value.shape[-1]
+            if width in _WIDTH_TO_BACKBONE:
+                return _WIDTH_TO_BACKBONE[width]
+            raise WeightsError(f"{source}: unknown DA3 embedding width {width}")
+    raise WeightsError(f"{source}: no '*pretrained.pos_embed' key; not an XDG or DA3 checkpoint")
+
+
+def _mismatch_message(source, missing, unexpected, shapes) -> str:
+    parts = [f"{source} does not match the model"]
+    if missing:
+        parts.append(f"missing keys ({len(missing)}): {_format_keys(missing)}")
+    if unexpected:
+        parts.append(f"unexpected keys ({len(unexpected)}): {_format_keys(unexpected)}")
+    if shapes:
+        parts.append(f"shape mismatches ({len(shapes)}): {_format_keys(shapes)}")
+    return "\n  ".join(parts)
+
+
+def _format_keys(keys: list[str], limit: int = 12) -> str:
+    shown = ", ".join(keys[:limit])
+    return shown + (f", ... and {len(keys) - limit} more" if len(keys) > limit else "")
+
+
+# --- where the weights are ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class WeightsLocation:
+    path: Path
+    source: str  # "--weights", "XDG_FILTER_WEIGHTS" or "user cache"
+
+
+def default_cache_path() -> Path:
+    cache = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(cache) / "xdg-filter" / HF_FILENAME
+
+
+def find_weights(path: str | Path | None = None) -> WeightsLocation | None:
+    """The first of --weights, $XDG_FILTER_WEIGHTS, the user cache; None if none is set up.
+
+    A path the user named explicitly (flag or variable) that does not exist is an error, not a
+    reason to fall through to another file.
+    """
+    if path is not None:
+        if not Path(path).is_file():
+            raise WeightsError(f"--weights {path}: file not found")
+        return WeightsLocation(Path(path), "--weights")
+    env = os.environ.get(WEIGHTS_ENV)
+    if env:
+        if not Path(env).is_file():
+            raise WeightsError(f"{WEIGHTS_ENV}={env}: file not found")
+        return WeightsLocation(Path(env), WEIGHTS_ENV)
+    cache = default_cache_path()
+    return WeightsLocation(cache, "user cache") if cache.is_file() else None
+
+
+def resolve_weights(path: str | Path | None = None) -> WeightsLocation:
+    """Like find_weights, but no weights at all is an error saying how to get them."""
+    location = find_weights(path)
+    if location is None:
+        raise WeightsError("no XDG weights found.\n" + how_to_get_weights())
+    return location
+
+
+def fingerprint(path: str | Path) -> str:
+    """The first 16 hex digits of the file's sha256."""
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        while chunk := f.read(1 << 22):
+            digest.update(chunk)
+    return digest.hexdigest()[:16]
+
+
+def how_to_get_weights() -> str:
+    cache = default_cache_path()
+    url = f"https://huggingface.co/{HF_REPO_ID}/resolve/{HF_REVISION}/{HF_FILENAME}"
+    try:
+        import huggingface_hub  # noqa: F401
+
+        download = "xdg-filter weights --download"
+    except ImportError:
+        download = "pip install 'xdg-filter[hub]', then xdg-filter weights --download"
+    return (
+        f"To get the official weights ({HF_FILENAME}, about 0.49 GB):\n"
+        f"  - with network access: {download}\n"
+        f"  - by hand (e.g. on another machine): download\n      {url}\n"
+        f"    and save it as {cache}\n"
+        f"    (or anywhere, then pass --weights PATH or set {WEIGHTS_ENV}=PATH)"
+    )
+
+
+def describe_weights(path: str | Path | None = None) -> str:
+    """What ``xdg-filter weights`` prints: where it looks, what it found, how to get the file."""
+    env = os.environ.get(WEIGHTS_ENV)
+    lines = [
+        "XDG weights are looked for in this order:",
+        f"  1. {'--weights PATH':<22}{path if path is not None else '(not given)'}",
+        f"  2. {'$' + WEIGHTS_ENV:<22}{env or '(not set)'}",
+        f"  3. {'user cache':<22}{default_cache_path()}",
+    ]
+    try:
+        location = find_weights(path)
+    except WeightsError as err:
+        return "\n".join([*lines, f"error: {err}", how_to_get_weights()])
+    if location is None:
+        return "\n".join([*lines, "found: nothing", how_to_get_weights()])
+    lines.append(f"found: {location.path} (from {location.source})")
+    try:
+        state_dict = read_checkpoint(location.path)
+        backbone = infer_backbone(state_dict, location.path)
+        from xdg_filter.model.xdg import XDGClassifier, XDGConfig  # avoids an import cycle
+
+        load_strict(XDGClassifier(XDGConfig(backbone=backbone)), state_dict, location.path)
+    except WeightsError as err:
+        return "\n".join([*lines, f"  not loadable: {err}"])
+    parameters = sum(v.numel() for v in state_dict.values())
+    lines += [
+        f"  size {location.path.stat().st_size / 1e6:.1f} MB, {len(state_dict)} tensors, "
+        f"{parameters:,} parameters, DA3-{backbone} backbone",
+        f"  sha256 {fingerprint(location.path)}",
+        "  loads strictly: yes",
+    ]
+    return "\n".join(lines)
+
+
+def download_weights(dest: str | Path | None = None, revision: str = HF_REVISION) -> Path:
+    """Download the released xdg.pth from the hub (needs huggingface_hub) to ``dest``."""
+    dest = Path(dest) if dest is not None else default_cache_path()
+    try:
+        from huggingface_hub import hf_hub_download
+    except ImportError:
+        raise WeightsError(
+            "downloading needs huggingface_hub, which is not installed.\n" + how_to_get_weights()
+        ) from None
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        downloaded = Path(
+            hf_hub_download(HF_REPO_ID, HF_FILENAME, revision=revision, local_dir=dest.parent)
+        )
+    except Exception as err:  # network, auth, offline mode: all end with the same advice
+        raise WeightsError(
+            f"download of {HF_REPO_ID}/{HF_FILENAME} failed: {err}\n" + how_to_get_weights()
+        ) from None
+    if downloaded.resolve() != dest.resolve():
+        os.replace(downloaded, dest)
+    read_checkpoint(dest)  # a damaged download fails here, not at scoring time
+    return dest
