@@ -312,3 +312,17 @@ def test_paths_with_spaces_and_non_ascii_work_end_to_end(tmp_path):
     assert (scene.database.parent / "sparse-xdg" / "0").is_dir()
     assert xdg_process(scene.database, "--undo").returncode == 0
     assert row_hashes(scene.database) == before
+
+
+def test_pairs_out_warns_once_about_image_names_with_spaces(synthetic, tmp_path):
+    conn = sqlite3.connect(synthetic.database)
+    conn.execute("UPDATE images SET name = 'my photo ' || name WHERE name LIKE 'A_%'")
+    conn.commit()
+    conn.close()
+    scores = known_answer_scores(synthetic, tmp_path / "s.tsv")
+    code, out = xdg_json(
+        synthetic.database, "--scores", scores, "--dry-run", "--pairs-out", tmp_path / "p"
+    )
+    assert code == 0
+    spaced = [w for w in out["warnings"] if "contain a space" in w]
+    assert len(spaced) == 1 and "8 image name(s)" in spaced[0]

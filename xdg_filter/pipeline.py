@@ -243,15 +243,16 @@ def write_outputs(options: FilterOptions, report: Report) -> None:
         removed = {p.pair_id for p in report.removed}
         kept_path = Path(f"{options.pairs_out}.kept.txt")
         removed_path = Path(f"{options.pairs_out}.removed.txt")
-        kept_lines, removed_lines = [], []
+        kept_lines, removed_lines, spaced = [], [], []
         for c in report.listing.candidates:
             check_tsv_safe(c.name1, c.name2)
-            if " " in c.name1 or " " in c.name2:
-                report.warnings.append(
-                    f"image name with a space ({c.name1!r} / {c.name2!r}): hloc and "
-                    "colmap matches_importer split pair lists on spaces"
-                )
+            spaced += [n for n in (c.name1, c.name2) if " " in n]
             (removed_lines if c.pair_id in removed else kept_lines).append(f"{c.name1} {c.name2}")
+        if spaced:
+            report.warnings.append(
+                f"{len(set(spaced))} image name(s) contain a space (e.g. {spaced[0]!r}): hloc "
+                "and colmap matches_importer split pair lists on spaces"
+            )
         kept_path.write_text("".join(line + "\n" for line in kept_lines), encoding="utf-8")
         removed_path.write_text("".join(line + "\n" for line in removed_lines), encoding="utf-8")
         report.outputs["pairs_kept"] = str(kept_path)
