@@ -242,3 +242,32 @@ def test_a_kill_after_commit_keeps_the_whole_edit_and_it_can_be_undone(synthetic
     code, out = xdg_json(synthetic.database, "--undo")
     assert code == 0 and out["pairs_restored"] == 4
     assert row_hashes(synthetic.database) == before
+
+
+def test_a_corrupt_undo_log_stops_the_run_before_any_edit(synthetic, scores_file):
+    undo_log_path(synthetic.database).write_text("this is not an undo log")
+    before = row_hashes(synthetic.database)
+    result = xdg(synthetic.database, "--scores", scores_file)
+    assert result.exit_code == ExitCode.UNDO
+    assert "undo log cannot be read" in result.stderr
+    assert row_hashes(synthetic.database) == before
+
+
+def test_a_read_only_undo_log_stops_the_run_before_any_edit(synthetic, scores_file):
+    assert xdg(synthetic.database, "--scores", scores_file, "-t", "0.05").exit_code == 0
+    edit(synthetic)
+    undo_log_path(synthetic.database).chmod(0o444)
+    before = row_hashes(synthetic.database)
+    result = xdg(synthetic.database, "--scores", scores_file, "-t", "0.99")
+    assert result.exit_code == ExitCode.UNDO and "read-only" in result.stderr
+    assert row_hashes(synthetic.database) == before
+
+
+def test_an_empty_database_is_reported_not_an_error(tmp_path):
+    database = tmp_path / "empty.db"
+    with pycolmap.Database.open(str(database)):
+        pass
+    scores = tmp_path / "none.tsv"
+    scores.write_text("image1\timage2\tp_match\n")
+    code, out = xdg_json(database, "--scores", scores)
+    assert code == 0 and out["pairs"]["candidates"] == 0 and out["edit"] is None

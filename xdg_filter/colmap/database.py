@@ -281,12 +281,19 @@ def check_is_sqlite_file(path: Path) -> None:
         )
 
 
+def is_read_only(path: Path) -> bool:
+    """Not writable by us, or without any write bit.
+
+    The write bits are checked too: root may write anywhere, but a file someone made read-only
+    (chmod a-w) is a statement we respect, as `rm` does.
+    """
+    return not os.access(path, os.W_OK) or not path.stat().st_mode & 0o222
+
+
 def check_can_write(path: Path) -> None:
     # SQLite in WAL mode also creates database.db-wal / -shm beside the file, and the undo log
     # goes there too, so the folder must be writable as well as the file.
-    # The write bits are checked too: root may write anywhere, but a database someone made
-    # read-only (chmod a-w) is a statement we respect, as `rm` does.
-    if not os.access(path, os.W_OK) or not path.stat().st_mode & 0o222:
+    if is_read_only(path):
         raise DatabaseError(
             f"{path}: the file is read-only; make it writable or use --dry-run to score and "
             "report without editing",

@@ -16,6 +16,7 @@ to see whether step 2 happened, and marks the run ``applied`` or drops it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -31,6 +32,7 @@ from xdg_filter.colmap.database import (
     CandidatePair,
     ColmapDatabase,
     classify_sqlite_error,
+    is_read_only,
 )
 from xdg_filter.errors import DatabaseError, UndoError
 
@@ -204,11 +206,22 @@ class UndoLog:
     def attach(cls, db: ColmapDatabase) -> UndoLog:
         path = undo_log_path(db.path)
         existed = path.exists()
-        db.connection.execute("ATTACH DATABASE ? AS undo", (str(path),))
+        if path.exists() and is_read_only(path):
+            raise UndoError(
+                f"{path}: the undo log is read-only; nothing was edited (make it writable: it "
+                "is what lets --undo restore this database)"
+            )
         log = cls(db, path)
         try:
+            db.connection.execute("ATTACH DATABASE ? AS undo", (str(path),))
             log.conn.execute("PRAGMA undo.synchronous=FULL")
             log.create_tables()
+        except sqlite3.DatabaseError as err:
+            log.detach()
+            raise UndoError(
+                f"{path}: the undo log cannot be read ({err}); nothing was edited. Move it "
+                "aside to start a new one (it holds the rows of earlier runs)"
+            ) from err
         except BaseException:
             log.detach()
             raise
@@ -217,7 +230,9 @@ class UndoLog:
         return log
 
     def detach(self) -> None:
-        self.conn.execute("DETACH DATABASE undo")
+        # Already detached, or never readable: then nothing is held.
+        with contextlib.suppress(sqlite3.Error):
+            self.conn.execute("DETACH DATABASE undo")
 
     def create_tables(self) -> None:
         self.conn.executescript(
