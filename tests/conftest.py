@@ -25,3 +25,14 @@ def synthetic(tmp_path) -> SyntheticDoppelgangers:
 @pytest.fixture
 def scores_file(synthetic, tmp_path) -> Path:
     return known_answer_scores(synthetic, tmp_path / "scores.tsv")
+
+
+@pytest.fixture(scope="session")
+def demo_scene(tmp_path_factory):
+    """The demo scene, rendered and matched once per test session (30-60 s on 2 cores).
+
+    Shared read-only: a test that edits it works on a copy of ``database_path``.
+    """
+    from xdg_filter.demo.build import build_demo
+
+    return build_demo(tmp_path_factory.mktemp("demo") / "scene")

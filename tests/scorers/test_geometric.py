@@ -160,14 +160,16 @@ def test_agreement_map_puts_the_threshold_at_the_chosen_cosine():
     assert p.tolist() == pytest.approx([0.0, 0.4, 0.8, 0.9, 1.0])
 
 
-@pytest.fixture(scope="module")
-def demo_scene(tmp_path_factory):
-    """The demo scene (tests/demo/conftest.py has its own; fixtures there are not seen here)."""
-    from xdg_filter.demo.build import build_demo
-
-    return build_demo(tmp_path_factory.mktemp("demo") / "scene")
-
-
+# Cues measured on this scene (seed 0) that do NOT separate its doppelganger pairs, so nobody
+# re-tries them blind: (1) the fraction of an image's matched keypoints, in the grid cells its
+# inliers cover, that the pair matches (a Cui & Tan-style missing-correspondence density):
+# medians 0.63 doppelganger vs 0.62 true at an 8x8 grid, no grid from 4 to 16 separates them,
+# because true pairs here match the facade only as well (05-07 has 1 % context inliers); (2)
+# rotation and translation-direction closure of triangles (relative poses from the stored F
+# and the known K): medians 0.37 vs 0.36 and 0.49 vs 0.44 degrees, because the fold is a
+# rigid shift, a consistent world that every cycle closes. Two end-of-street views that see
+# both copies (one large, one small) left the fold and the scores as they were (19 of 120
+# doppelganger pairs removed); two views from farther back made even the known answer fold.
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
