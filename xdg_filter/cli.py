@@ -9,9 +9,13 @@ from pathlib import Path
 import click
 
 from xdg_filter import __version__
+from xdg_filter.cli_common import fail
 from xdg_filter.cli_evaluate import evaluate
+from xdg_filter.cli_extras import demo_command, weights_command
+from xdg_filter.cli_train import train
 from xdg_filter.colmap.edit import RemoveMode
 from xdg_filter.colmap.mapping import MAPPERS
+from xdg_filter.distributed import DistributedScorer, ShardSpec, Worker
 from xdg_filter.errors import ExitCode, XdgFilterError
 from xdg_filter.evaluate.sweep import format_sweep_table
 from xdg_filter.pipeline import (
@@ -19,6 +23,8 @@ from xdg_filter.pipeline import (
     DEFAULT_THRESHOLD,
     FilterOptions,
     run,
+    score_read_only,
+    score_shard,
     sweep,
     undo,
 )
@@ -57,11 +63,6 @@ class FilterGroup(click.Group):
 
     def format_help(self, ctx, formatter):
         self.commands["filter"].format_help(ctx, formatter)
-
-
-def fail(err: XdgFilterError) -> None:
-    click.echo(f"xdg-filter: error: {err}", err=True)
-    sys.exit(int(err.code))
 
 
 @click.group(cls=FilterGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -209,9 +210,39 @@ def main() -> None:
     help="XDG compute precision (auto: bf16 on CUDA, fp16 before Ampere, fp32 on CPU).",
 )
 @click.option(
+    "--cache-mem",
+    type=click.IntRange(1),
+    metavar="BYTES",
+    help="XDG: memory bound of the per-image prefix cache (default: a quarter of the free memory).",
+)
+@click.option(
+    "--no-score-cache",
+    is_flag=True,
+    help="XDG: do not read or write the resumable score store (DATABASE.xdg-scores.sqlite).",
+)
+@click.option(
+    "--score-cache",
+    type=click.Path(path_type=Path),
+    help="XDG: where the resumable score store lives (default: beside the database). An interrupted run resumes from it; a changed image or model invalidates exactly its entries.",
+)
+@click.option(
+    "--compile",
+    "compile_model",
+    is_flag=True,
+    help="XDG: torch.compile the pair pass (CUDA; slower start, faster steady state).",
+)
+@click.option(
+    "--decode-workers", type=click.IntRange(1), help="XDG: image decoding threads (default 4)."
+)
+@click.option(
     "--skip-unreadable",
     is_flag=True,
     help="Keep pairs whose images cannot be read (listed in the report) instead of stopping.",
+)
+@click.option(
+    "--shard",
+    metavar="K/N",
+    help="Score only slice K of N of the candidates into --scores-out (for job arrays); apply all slices later with --scores a.tsv --scores b.tsv ...",
 )
 @click.option(
     "--lock-timeout",
@@ -280,9 +311,38 @@ def filter_command(database, **kw) -> None:
             resolution=kw["resolution"],
             skip_unreadable=kw["skip_unreadable"],
             dtype=kw["dtype"],
+            cache_mem=kw["cache_mem"],
+            no_score_cache=kw["no_score_cache"],
+            score_cache=kw["score_cache"],
+            compile=kw["compile_model"],
+            workers=kw["decode_workers"],
         )
+        worker = Worker.from_env()
+        if worker is not None:
+            worker.init()
+            if scorer_options.device == "auto":
+                scorer_options.device = worker.device
+
+        def make():
+            scorer = make_scorer(kw["scorer"], scorer_options)
+            return scorer if worker is None else DistributedScorer(scorer, worker)
+
+        if kw["shard"]:
+            shard = ShardSpec.parse(kw["shard"])
+            count = score_shard(
+                options, make_scorer(kw["scorer"], scorer_options), shard, kw["scores_out"]
+            )
+            if not quiet:
+                click.echo(
+                    f"xdg-filter: shard {kw['shard']}: {count} pairs scored into {kw['scores_out']}",
+                    err=True,
+                )
+            return
+        if worker is not None and worker.rank != 0:
+            score_read_only(options, make)  # rank 0 alone decides, edits, maps and reports
+            return
         if kw["do_sweep"]:
-            scorer_name, rows = sweep(options, lambda: make_scorer(kw["scorer"], scorer_options))
+            scorer_name, rows = sweep(options, make)
             if not quiet:
                 click.echo(
                     f"xdg-filter: {database} ({scorer_name}): what each threshold would remove",
@@ -299,7 +359,7 @@ def filter_command(database, **kw) -> None:
             return
         report = run(
             options,
-            lambda: make_scorer(kw["scorer"], scorer_options),
+            make,
             progress=(lambda m: None)
             if quiet
             else (lambda m: click.echo(f"xdg-filter: {m}", err=True)),
@@ -328,88 +388,26 @@ def check_usage(kw: dict) -> None:
         usage("--compare needs --then-map")
     if kw["do_sweep"] and (kw["do_undo"] or kw["then_map"]):
         usage("--sweep only reports; it cannot be combined with --undo or --then-map")
+    if kw["shard"] and not kw["scores_out"]:
+        usage("--shard K/N writes its slice of the scores: give --scores-out FILE")
+    if kw["shard"] and (kw["do_undo"] or kw["then_map"] or kw["do_sweep"] or kw["scores"]):
+        usage(
+            "--shard only scores a slice; it cannot be combined with --undo, --then-map, --sweep or --scores"
+        )
+    if Worker.from_env() is not None and (kw["shard"] or kw["do_undo"] or kw["do_sweep"]):
+        usage(
+            "under torchrun only the filter run itself is distributed; run --shard, --undo and --sweep in one process"
+        )
     if kw["force"] and not kw["do_undo"]:
         usage("--force only applies to --undo")
     if kw["resolution"] % 14:
         usage(f"--resolution must be a multiple of 14 (the ViT patch size), got {kw['resolution']}")
 
 
-@main.command("demo")
-@click.option(
-    "--folder",
-    type=click.Path(path_type=Path),
-    help="Build the scene here and keep it (default: a temporary folder, removed afterwards).",
-)
-@click.option(
-    "--seed", type=int, default=0, show_default=True, help="Scene seed (textures, camera jitter)."
-)
-@click.option("--json", "as_json", is_flag=True, help="Print the filter report as JSON on stdout.")
-@click.option("--quiet", "-q", is_flag=True, help="Only the verdict.")
-def demo_command(folder, seed, as_json, quiet) -> None:
-    """Render a scene with two identical buildings, match it, filter it, map before and after.
-
-    Plain mapping folds the scene (images of one building registered at the other's place);
-    the filtered database maps correctly. Exits 1 if the filter did not repair the fold.
-    """
-    import tempfile
-
-    from xdg_filter.demo.run import run_demo
-
-    say = (lambda m: None) if quiet else (lambda m: click.echo(f"xdg-filter: {m}", err=True))
-    with tempfile.TemporaryDirectory(prefix="xdg-filter-demo-") as scratch:
-        where = folder or Path(scratch) / "demo"
-        try:
-            result = run_demo(where, seed=seed, progress=say, show_progress=not quiet)
-        except XdgFilterError as err:
-            fail(err)
-        if not quiet:
-            click.echo(result.report.summary(), err=True)
-        indent = "\n" + " " * 22
-        click.echo(
-            f"demo: {len(result.scene.images)} images, {len(result.scene.pairs)} verified pairs, "
-            f"{len(result.scene.doppelganger_pairs)} of them doppelgangers (from the renderer)\n"
-            f"  unfiltered mapping: {result.unfiltered.summary().replace(chr(10), indent)}\n"
-            f"  filtered mapping:   {result.filtered.summary().replace(chr(10), indent)}",
-            err=True,
-        )
-        if as_json:
-            click.echo(json.dumps(result.report.to_json(), indent=2))
-    if not result.repaired:
-        click.echo("demo: the filtered scene is not correct; please report this", err=True)
-        sys.exit(1)
-    click.echo(
-        "demo: repaired: the fold is gone" + (f"; files in {folder}" if folder else ""), err=True
-    )
-
-
-@main.command("weights")
-@click.option(
-    "--weights",
-    type=click.Path(path_type=Path),
-    help="Check this checkpoint instead of the default search.",
-)
-@click.option(
-    "--download",
-    is_flag=True,
-    help="Download xdg.pth from the Hugging Face hub into the user cache (needs network and `pip install huggingface_hub`).",
-)
-def weights_command(weights, download) -> None:
-    """Where the XDG weights are looked for, what was found, and how to get them.
-
-    Order: --weights PATH, then $XDG_FILTER_WEIGHTS, then ~/.cache/xdg-filter/xdg.pth.
-    """
-    from xdg_filter.model.weights import describe_weights, download_weights
-
-    try:
-        if download:
-            path = download_weights()
-            click.echo(f"xdg-filter: downloaded {path}", err=True)
-        click.echo(describe_weights(weights))
-    except XdgFilterError as err:
-        fail(err)
-
-
 main.add_command(evaluate)
+main.add_command(train)
+main.add_command(demo_command)
+main.add_command(weights_command)
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 
+from xdg_filter.cli_common import fail
 from xdg_filter.errors import XdgFilterError
 from xdg_filter.evaluate import (
     draw_pair_evaluation,
@@ -21,11 +22,6 @@ from xdg_filter.evaluate import (
 )
 from xdg_filter.pipeline import DEFAULT_MIN_INLIERS, DEFAULT_THRESHOLD, check_image_folder
 from xdg_filter.scorers import SCORER_NAMES, ScorerOptions, ScoringInputs, make_scorer
-
-
-def fail(err: XdgFilterError) -> None:
-    click.echo(f"xdg-filter: error: {err}", err=True)
-    raise SystemExit(int(err.code))
 
 
 @click.group("evaluate")

@@ -85,3 +85,66 @@ def splits(before: Components, after: Components) -> list[tuple[int, list[int]]]
         if len(pieces) > 1:
             broken.append((index, sorted(pieces.values(), reverse=True)))
     return broken
+
+
+def locality_order(image_ids: Sequence[int], edges: Sequence[tuple[int, int]]) -> list[int]:
+    """Images ordered so that graph neighbours sit close together (Cuthill-McKee).
+
+    Breadth-first from a lowest-degree image of each component, neighbours visited by
+    ascending degree, components one after another (largest first). Along a capture path this
+    recovers the path; contiguous blocks of this order share many images.
+    """
+    neighbours: dict[int, list[int]] = {int(i): [] for i in image_ids}
+    for a, b in edges:
+        neighbours[int(a)].append(int(b))
+        neighbours[int(b)].append(int(a))
+    degree = {i: len(n) for i, n in neighbours.items()}
+    for i in neighbours:
+        neighbours[i].sort(key=lambda j: (degree[j], j))
+    order: list[int] = []
+    seen: set[int] = set()
+    for component in connected_components(list(neighbours), edges).members:
+        start = min(component, key=lambda i: (degree[i], i))
+        queue, head = [start], 0
+        seen.add(start)
+        while head < len(queue):
+            node = queue[head]
+            head += 1
+            for other in neighbours[node]:
+                if other not in seen:
+                    seen.add(other)
+                    queue.append(other)
+        order.extend(queue)
+    return order
+
+
+def partition_pairs(
+    image_ids: Sequence[int], pairs: Sequence[tuple[int, int]], parts: int
+) -> np.ndarray:
+    """Split pairs into ``parts`` contiguous blocks of (nearly) equal size along the graph.
+
+    Pairs are sorted by the locality-order positions of their images and cut into blocks, so
+    each block's pairs share images and a per-image cache pays off within each worker. Returns
+    the part index (0 .. parts-1) of each pair, in the order given. Deterministic.
+    """
+    if parts < 1:
+        raise ValueError(f"parts must be >= 1, got {parts}")
+    if not pairs:
+        return np.zeros(0, dtype=np.int64)
+    position = {image: k for k, image in enumerate(locality_order(image_ids, pairs))}
+    keys = np.array([sorted((position[a], position[b])) for a, b in pairs], dtype=np.int64)
+    ranked = np.lexsort((keys[:, 1], keys[:, 0]))
+    assignment = np.empty(len(pairs), dtype=np.int64)
+    assignment[ranked] = np.arange(len(pairs)) * parts // len(pairs)
+    return assignment
+
+
+def images_on_several_parts(pairs: Sequence[tuple[int, int]], assignment: np.ndarray) -> float:
+    """Share of the pairs' images that more than one part must encode (0 = no duplication)."""
+    parts_of: dict[int, set[int]] = {}
+    for (a, b), part in zip(pairs, assignment.tolist(), strict=True):
+        parts_of.setdefault(a, set()).add(part)
+        parts_of.setdefault(b, set()).add(part)
+    if not parts_of:
+        return 0.0
+    return sum(len(p) > 1 for p in parts_of.values()) / len(parts_of)

@@ -133,6 +133,7 @@ def run(
             components_after=after,
             timings=timings,
             scorer_note=getattr(scorer, "note", ""),
+            scorer_details=getattr(scorer, "details", {}),
         )
         for _, pieces in splits(before, after):
             report.warnings.append(
@@ -259,10 +260,12 @@ def write_outputs(options: FilterOptions, report: Report) -> None:
         report.outputs["pairs_removed"] = str(removed_path)
 
 
-def sweep(options: FilterOptions, scorer: Scorer | Callable[[], Scorer], taus=None):
-    """For tau over a grid: how many pairs would go, and the components left. No edit."""
-    from xdg_filter.evaluate.sweep import DEFAULT_TAUS, sweep_thresholds
+def score_read_only(options: FilterOptions, scorer: Scorer | Callable[[], Scorer]):
+    """List and score the candidates without opening the database for writing.
 
+    Returns (scorer, listing, image_names, scores). For --sweep, --shard and the torchrun
+    ranks other than 0, which never edit.
+    """
     check_image_folder(options.images)
     with ColmapDatabase.open(options.database, writable=False) as db:
         listing = db.list_pairs(options.min_inliers)
@@ -272,6 +275,14 @@ def sweep(options: FilterOptions, scorer: Scorer | Callable[[], Scorer], taus=No
     scores = scorer.score(
         ScoringInputs(listing.candidates, options.database, options.images, image_names)
     )
+    return scorer, listing, image_names, scores
+
+
+def sweep(options: FilterOptions, scorer: Scorer | Callable[[], Scorer], taus=None):
+    """For tau over a grid: how many pairs would go, and the components left. No edit."""
+    from xdg_filter.evaluate.sweep import DEFAULT_TAUS, sweep_thresholds
+
+    scorer, listing, image_names, scores = score_read_only(options, scorer)
     check_scores(listing.candidates, scores.p_match, scores.unscored)
     scored = [c for c in listing.candidates if c.pair_id in scores.p_match]
     unscored = [c for c in listing.candidates if c.pair_id not in scores.p_match]
@@ -284,10 +295,39 @@ def sweep(options: FilterOptions, scorer: Scorer | Callable[[], Scorer], taus=No
     )
 
 
+def score_shard(options: FilterOptions, scorer: Scorer, shard, scores_out: Path) -> int:
+    """Score shard K/N of the candidates into ``scores_out``; returns the pairs written.
+
+    The file's first line records the shard and the candidate set, so that applying the
+    merged shards detects a missing, doubled or stale slice.
+    """
+    from xdg_filter.distributed import ShardScorer
+
+    shard_scorer = ShardScorer(scorer, shard)
+    _, listing, _, scores = score_read_only(options, shard_scorer)
+    if scores.unscored:
+        raise ScoresError(
+            f"{len(scores.unscored)} pair(s) of this shard could not be scored "
+            f"({next(iter(scores.unscored.values()))}); a shard file must be complete"
+        )
+    return write_scores(
+        scores_out, listing.candidates, scores.p_match, comment=shard.header(listing.candidates)
+    )
+
+
 def undo(database: Path, *, force: bool = False, lock_timeout: float = 5.0):
     """Restore the pairs of the latest run on ``database``."""
     with ColmapDatabase.open(database, writable=True, lock_timeout=lock_timeout) as db:
         return undo_latest(db, force=force)
 
 
-__all__ = ["FilterOptions", "run", "sweep", "undo", "decide", "MappingResult"]
+__all__ = [
+    "FilterOptions",
+    "run",
+    "sweep",
+    "score_shard",
+    "score_read_only",
+    "undo",
+    "decide",
+    "MappingResult",
+]

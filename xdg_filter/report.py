@@ -36,6 +36,7 @@ class Report:
     warnings: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     scorer_note: str = ""
+    scorer_details: dict = field(default_factory=dict)
 
     @property
     def kept(self) -> int:
@@ -53,6 +54,7 @@ class Report:
             "schema_version": SCHEMA_VERSION,
             "database": str(self.database),
             "scorer": self.scorer,
+            "scorer_details": self.scorer_details,
             "threshold": self.threshold,
             "min_inliers": self.min_inliers,
             "dry_run": self.dry_run,

@@ -19,7 +19,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import signal
 import sqlite3
 import time
 from collections.abc import Sequence
@@ -35,6 +34,7 @@ from xdg_filter.colmap.database import (
     is_read_only,
 )
 from xdg_filter.errors import DatabaseError, UndoError
+from xdg_filter.faults import fault_point
 
 UNDO_SUFFIX = ".xdg-undo.sqlite"
 EDITED_TABLES = ("two_view_geometries", "matches")
@@ -397,13 +397,3 @@ def sync_folder(folder: Path) -> None:
         pass
     finally:
         os.close(fd)
-
-
-def fault_point(name: str) -> None:
-    """Kill this process with SIGKILL at ``name`` when XDG_FILTER_FAULT says so.
-
-    Only the tests set the variable: they need a real ``kill -9`` at an exact point of the
-    edit to show that it is all-or-nothing.
-    """
-    if os.environ.get("XDG_FILTER_FAULT") == name:
-        os.kill(os.getpid(), signal.SIGKILL)

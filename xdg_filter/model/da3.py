@@ -117,6 +117,28 @@ class Attention(nn.Module):
         x = F.scaled_dot_product_attention(q, k, v)
         return self.proj(x.transpose(1, 2).reshape(batch, n, dim))
 
+    def forward_queries(self, x: Tensor, positions: Tensor | None, queries: Tensor) -> Tensor:
+        """The attention output at the tokens ``queries`` only: x (B, N, C) -> (B, Q, C).
+
+        Keys and values still come from every token; only the query rows of the fused qkv
+        weight, the attention and ``proj`` are restricted to the Q selected tokens.
+        """
+        batch, n, dim = x.shape
+        heads, head_dim = self.num_heads, dim // self.num_heads
+        if isinstance(self.qkv, nn.Linear):
+            weight, bias = self.qkv.weight, self.qkv.bias
+            q = F.linear(x[:, queries], weight[:dim], None if bias is None else bias[:dim])
+            kv = F.linear(x, weight[dim:], None if bias is None else bias[dim:])
+        else:  # a wrapped linear (unmerged LoRA) has no weight to slice: compute, then slice
+            q, kv = self.qkv(x[:, queries])[..., :dim], self.qkv(x)[..., dim:]
+        q = q.reshape(batch, len(queries), heads, head_dim).transpose(1, 2)
+        k, v = kv.reshape(batch, n, 2, heads, head_dim).permute(2, 0, 3, 1, 4)
+        q, k = self.q_norm(q), self.k_norm(k)
+        if self.rope is not None and positions is not None:
+            q, k = self.rope(q, positions[:, queries]), self.rope(k, positions)
+        x = F.scaled_dot_product_attention(q, k, v)
+        return self.proj(x.transpose(1, 2).reshape(batch, len(queries), dim))
+
 
 class Mlp(nn.Module):
     def __init__(self, dim: int, hidden: int):
@@ -155,6 +177,14 @@ class Block(nn.Module):
     def forward(self, x: Tensor, positions: Tensor | None = None) -> Tensor:
         x = x + self.ls1(self.attn(self.norm1(x), positions))
         return x + self.ls2(self.mlp(self.norm2(x)))
+
+    def forward_queries(self, x: Tensor, positions: Tensor | None, queries: Tensor) -> Tensor:
+        """``forward(x, positions)[:, queries]`` without computing the other tokens' outputs:
+        what a last block costs when only its camera tokens are read."""
+        x_queries = x[:, queries] + self.ls1(
+            self.attn.forward_queries(self.norm1(x), positions, queries)
+        )
+        return x_queries + self.ls2(self.mlp(self.norm2(x_queries)))
 
 
 class PatchEmbed(nn.Module):

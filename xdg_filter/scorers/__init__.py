@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from xdg_filter.errors import ScoresError
@@ -24,7 +24,12 @@ class ScorerOptions:
     resolution: int = 560
     skip_unreadable: bool = False
     dtype: str = "auto"
-    extra: dict = field(default_factory=dict)
+    # The fast engine (xdg_filter/engine): prefix-cache bound, score store, compile, decoders.
+    cache_mem: int | None = None  # bytes; None: a quarter of the free memory
+    no_score_cache: bool = False
+    score_cache: Path | None = None  # None: DATABASE.xdg-scores.sqlite
+    compile: bool = False
+    workers: int | None = None  # image decoding threads
 
 
 def make_scorer(name: str, options: ScorerOptions) -> Scorer:

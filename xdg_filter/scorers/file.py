@@ -32,9 +32,14 @@ class ScoreLine:
     where: str  # "file:line", for messages
 
 
-def write_scores(path: Path, candidates: Sequence[CandidatePair], p_match: dict[int, float]) -> int:
-    """Write every scored candidate; returns the number of lines written."""
-    lines = ["\t".join(COLUMNS)]
+def write_scores(
+    path: Path,
+    candidates: Sequence[CandidatePair],
+    p_match: dict[int, float],
+    comment: str | None = None,
+) -> int:
+    """Write every scored candidate (after a ``# comment`` line, if given); returns the count."""
+    lines = ([comment] if comment else []) + ["\t".join(COLUMNS)]
     for pair in candidates:
         if pair.pair_id in p_match:
             check_tsv_safe(pair.name1, pair.name2)
@@ -43,7 +48,7 @@ def write_scores(path: Path, candidates: Sequence[CandidatePair], p_match: dict[
                 f"{pair.num_inliers}\t{pair.pair_id}"
             )
     Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
-    return len(lines) - 1
+    return len(lines) - 1 - bool(comment)
 
 
 def check_tsv_safe(*names: str) -> None:
@@ -132,10 +137,68 @@ def shorten(items: Sequence[str], limit: int = 10) -> str:
     return shown + (f", ... ({len(items) - limit} more)" if len(items) > limit else "")
 
 
+def read_shard_header(path: Path) -> tuple[int, int, int, str] | None:
+    """(K, N, candidates, fingerprint) of a file written by ``--shard K/N``, else None."""
+    from xdg_filter.distributed import SHARD_HEADER
+
+    try:
+        with open(path, encoding="utf-8") as handle:
+            first = handle.readline().strip()
+    except OSError:
+        return None  # read_score_lines reports it
+    if not first.startswith(SHARD_HEADER):
+        return None
+    try:
+        fields = first[len(SHARD_HEADER) :].split()
+        k, n = (int(x) for x in fields[0].split("/"))
+        values = dict(f.split("=", 1) for f in fields[1:])
+        return k, n, int(values["candidates"]), values["fingerprint"]
+    except (ValueError, KeyError, IndexError):
+        raise ScoresError(f"{path}:1: malformed shard header {first!r}") from None
+
+
+def check_shards(paths: Sequence[Path], candidates: Sequence[CandidatePair]) -> None:
+    """Shard files must be exactly 1..N of one split of these very candidates."""
+    from xdg_filter.distributed import candidates_fingerprint
+
+    headers = [(path, read_shard_header(path)) for path in paths]  # a path given twice counts twice
+    shards = [(p, h) for p, h in headers if h is not None]
+    if not shards:
+        return
+    plain = [str(p) for p, h in headers if h is None]
+    if plain:
+        raise ScoresError(f"mixing shard files with plain score files ({', '.join(plain)})")
+    counts = {h[1] for _, h in shards}
+    if len(counts) > 1:
+        raise ScoresError(f"shard files of different splits (N = {sorted(counts)})")
+    (count,) = counts
+    fingerprint = candidates_fingerprint(candidates)
+    stale = [str(p) for p, h in shards if h[3] != fingerprint]
+    if stale:
+        raise ScoresError(
+            f"shard file(s) {', '.join(stale)} were scored for another candidate set (the "
+            "database changed, or another --min-inliers); score them again"
+        )
+    seen: dict[int, list[str]] = {}
+    for path, h in shards:
+        seen.setdefault(h[0], []).append(str(path))
+    overlapping = {k: v for k, v in seen.items() if len(v) > 1}
+    if overlapping:
+        shown = "; ".join(f"shard {k}/{count} in {', '.join(v)}" for k, v in overlapping.items())
+        raise ScoresError(f"overlapping shards: {shown}")
+    missing = sorted(set(range(1, count + 1)) - set(seen))
+    if missing:
+        raise ScoresError(
+            f"missing shard(s) {', '.join(f'{k}/{count}' for k in missing)}: "
+            f"{len(missing)} of {count} slices were not given"
+        )
+
+
 class FileScorer:
     """Applies scores from one or more TSV files; every candidate must have a score."""
 
     name = "file"
+    per_pair = True
 
     def __init__(self, paths: Sequence[Path], note: str = ""):
         if not paths:
@@ -144,6 +207,7 @@ class FileScorer:
         self.note = note or ", ".join(map(str, self.paths))
 
     def score(self, inputs: ScoringInputs) -> PairScores:
+        check_shards(self.paths, inputs.candidates)
         lines = [line for path in self.paths for line in read_score_lines(path)]
         p_match = match_scores_to_pairs(lines, inputs.image_names)
         missing = [c for c in inputs.candidates if c.pair_id not in p_match]

@@ -75,6 +75,7 @@ class GeometricScorer:
     """
 
     name = "geometric"
+    per_pair = False  # judges each pair from the whole graph: cannot be split across workers
 
     def __init__(
         self,

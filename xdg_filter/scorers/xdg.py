@@ -1,21 +1,32 @@
 """The XDG scorer: candidate pairs + the image folder -> p(match) from the XDG classifier.
 
-Each image is decoded and preprocessed once per run, kept (as uint8) only while some pair still
-needs it, and pairs are scored in batches. A missing or unreadable image stops the run with an
-error naming the file, or, with ``skip_unreadable``, leaves its pairs unscored with the reason --
-never a substitute image or a shifted score.
+The work is done by ``xdg_filter.engine``: each image is decoded once per run in a background
+thread pool and its backbone prefix is computed once and reused by all its pairs, which run in
+batches in graph-locality order. Scores are persisted as they are produced in a score store
+beside the database (``database.db.xdg-scores.sqlite``), so an interrupted run resumes where it
+stopped; a changed image or model rescores exactly what it changes. A missing or unreadable
+image stops the run with an error naming the file, or, with ``skip_unreadable``, leaves its
+pairs unscored with the reason -- never a substitute image or a shifted score.
 """
 
 from __future__ import annotations
 
-from collections import Counter
-from collections.abc import Iterator, Sequence
+import sqlite3
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import numpy as np
-import torch
+from tqdm import tqdm
 
 from xdg_filter.colmap.database import CandidatePair
+from xdg_filter.engine.engine import PairEngine
+from xdg_filter.engine.loader import FolderImages
+from xdg_filter.engine.score_store import (
+    ScoreStore,
+    file_fingerprint,
+    model_fingerprint,
+    store_path_for,
+)
 from xdg_filter.errors import ExitCode, ImageError, WeightsError, XdgFilterError
 from xdg_filter.model.preprocess import DEFAULT_RESOLUTION, check_resolution, load_image
 from xdg_filter.model.weights import find_weights, how_to_get_weights, resolve_weights
@@ -25,6 +36,7 @@ from xdg_filter.scorers.base import PairScores, ScoringInputs
 
 class XDGScorer:
     name = "xdg"
+    per_pair = True  # each pair scored on its own: the work splits across workers
 
     def __init__(
         self,
@@ -35,22 +47,39 @@ class XDGScorer:
         resolution: int = DEFAULT_RESOLUTION,
         skip_unreadable: bool = False,
         model: XDGClassifier | None = None,
+        cache_mem: int | None = None,
+        score_cache: bool | str | Path = True,
+        compile: bool = False,
+        workers: int = 4,
     ):
-        """``model``: an already built classifier (then ``weights`` is not read)."""
+        """``model``: an already built classifier (then ``weights`` is not read; it is copied,
+        not modified). ``batch_size``: pairs per forward, by default from free memory;
+        ``cache_mem``: prefix-cache bytes (default: ``engine.batching.default_cache_mem``);
+        ``score_cache``: True for the store beside the database, a path, or False for none;
+        ``compile``: torch.compile the per-pair blocks; ``workers``: image decode threads."""
         try:
             self.resolution = check_resolution(resolution)
             self.device = resolve_device(device) if model is None else model.mean.device
             self.dtype = dtype
-            autocast_dtype(self.device, dtype)
+            self.amp = autocast_dtype(self.device, dtype)
         except ValueError as err:
             raise XdgFilterError(str(err), ExitCode.USAGE) from None
         if batch_size is not None and batch_size < 1:
             raise XdgFilterError(f"batch size must be at least 1, not {batch_size}", ExitCode.USAGE)
-        # 16 pairs per forward pass is the reference's inference batch; the CPU gains nothing.
-        self.batch_size = batch_size or (16 if self.device.type == "cuda" else 2)
+        if cache_mem is not None and cache_mem < 0:
+            raise XdgFilterError(
+                f"cache memory must be >= 0 bytes, not {cache_mem}", ExitCode.USAGE
+            )
+        self.batch_size = batch_size
+        self.cache_mem = cache_mem
+        self.score_cache = score_cache
+        self.compile = compile
+        self.workers = workers
         self.skip_unreadable = skip_unreadable
         self.location = None if model is not None else resolve_weights(weights)
         self._model = model
+        self._engine: PairEngine | None = None
+        self._model_fingerprint: str | None = None
         where = f"{self.location.path} from {self.location.source}" if self.location else "model"
         self.note = f"{where}, {self.device}, {self.resolution}px"
 
@@ -65,10 +94,14 @@ class XDGScorer:
         return cls(
             weights=options.weights,
             device=options.device,
-            dtype=getattr(options, "dtype", None) or options.extra.get("dtype", "auto"),
+            dtype=options.dtype,
             batch_size=options.batch_size,
             resolution=options.resolution,
             skip_unreadable=options.skip_unreadable,
+            cache_mem=options.cache_mem,
+            score_cache=False if options.no_score_cache else options.score_cache or True,
+            compile=options.compile,
+            workers=options.workers or 4,
         )
 
     @property
@@ -79,50 +112,90 @@ class XDGScorer:
             )
         return self._model
 
+    @property
+    def engine(self) -> PairEngine:
+        if self._engine is None:
+            model = self.model
+            self._model_fingerprint = model_fingerprint(model, f"{self.device.type}:{self.amp}")
+            self._engine = PairEngine(
+                model,
+                batch_size=self.batch_size,
+                cache_mem=self.cache_mem,
+                dtype=self.dtype,
+                compile=self.compile,
+                copy_model=self.location is None,  # a model we loaded ourselves is ours to merge
+            )
+        return self._engine
+
     def score(self, inputs: ScoringInputs) -> PairScores:
         if inputs.images is None:
             raise ImageError("the xdg scorer reads the images: pass the image folder (--images)")
+        engine = self.engine
         scores = PairScores(p_match={})
-        batch: list[tuple[CandidatePair, np.ndarray, np.ndarray]] = []
-        for pair, image1, image2 in self._decoded_pairs(inputs.candidates, inputs.images, scores):
-            batch.append((pair, image1, image2))
-            if len(batch) == self.batch_size:
-                self._score_batch(batch, scores)
-                batch = []
-        if batch:
-            self._score_batch(batch, scores)
+        todo, store, fingerprints = list(inputs.candidates), None, {}
+        if self.score_cache and todo:
+            fingerprints = self._fingerprints(todo, inputs.images, scores)
+            todo = [c for c in todo if c.pair_id not in scores.unscored]
+            store = self._open_store(inputs.database)
+        if store is not None:
+            store.forget_changed_images(fingerprints)
+            found = store.lookup(((c.name1, c.name2) for c in todo), fingerprints)
+            scores.p_match.update(
+                (c.pair_id, found[c.name1, c.name2]) for c in todo if (c.name1, c.name2) in found
+            )
+            todo = [c for c in todo if c.pair_id not in scores.p_match]
+        by_id = {c.pair_id: c for c in todo}
+        pairs = [(c.pair_id, c.name1, c.name2) for c in todo]
+        images = FolderImages(inputs.images, self.resolution, self.workers, decode=load_image)
+        progress = tqdm(total=len(pairs), desc="xdg", unit="pair", disable=None)
+        try:
+            for outcomes in engine.score(pairs, images, self.skip_unreadable):
+                produced = []
+                for outcome in outcomes:
+                    if outcome.error is not None:
+                        scores.unscored[outcome.key] = outcome.error
+                    else:
+                        scores.p_match[outcome.key] = outcome.p_match
+                        pair = by_id[outcome.key]
+                        produced.append((pair.name1, pair.name2, outcome.p_match))
+                if store is not None and produced:
+                    store.add(produced, fingerprints)
+                progress.update(len(outcomes))
+        finally:
+            progress.close()
+            images.close()
+            if store is not None:
+                store.close()
         return scores
 
-    def _decoded_pairs(
+    def _fingerprints(
         self, candidates: Sequence[CandidatePair], folder: Path, scores: PairScores
-    ) -> Iterator[tuple[CandidatePair, np.ndarray, np.ndarray]]:
-        """Candidates with both images decoded; each image decoded once and dropped after its
-        last pair. Pairs with an unreadable image go to ``scores.unscored`` (or raise)."""
-        pending = Counter(name for pair in candidates for name in (pair.name1, pair.name2))
-        decoded: dict[str, np.ndarray] = {}
-        failed: dict[str, str] = {}
-        for pair in candidates:
-            for name in (pair.name1, pair.name2):
-                if name not in decoded and name not in failed:
-                    try:
-                        decoded[name] = load_image(folder / name, self.resolution)
-                    except ImageError as err:
-                        if not self.skip_unreadable:
-                            raise
-                        failed[name] = str(err)
-            bad = [failed[name] for name in (pair.name1, pair.name2) if name in failed]
-            if bad:
-                scores.unscored[pair.pair_id] = "; ".join(bad)
-            else:
-                yield pair, decoded[pair.name1], decoded[pair.name2]
-            for name in (pair.name1, pair.name2):
-                pending[name] -= 1
-                if pending[name] == 0:
-                    decoded.pop(name, None)
+    ) -> dict[str, str]:
+        """Each image's content fingerprint; pairs of a missing image go to ``scores.unscored``
+        under ``skip_unreadable`` (else its ImageError is raised)."""
+        names = list(dict.fromkeys(n for c in candidates for n in (c.name1, c.name2)))
 
-    def _score_batch(self, batch, scores: PairScores) -> None:
-        pixels = np.stack([np.stack((image1, image2)) for _, image1, image2 in batch])
-        images = torch.from_numpy(pixels).permute(0, 1, 4, 2, 3)  # (B, 2, 3, R, R) uint8
-        p_match = self.model.predict(images)
-        for (pair, _, _), p in zip(batch, p_match.tolist(), strict=True):
-            scores.p_match[pair.pair_id] = float(p)
+        def fingerprint(name: str) -> str | ImageError:
+            try:
+                return file_fingerprint(folder / name)
+            except ImageError as err:
+                return err
+
+        with ThreadPoolExecutor(max(1, self.workers)) as pool:
+            results = dict(zip(names, pool.map(fingerprint, names), strict=True))
+        failed = {name: r for name, r in results.items() if isinstance(r, ImageError)}
+        if failed and not self.skip_unreadable:
+            raise next(iter(failed.values()))
+        for c in candidates:
+            reasons = [str(failed[n]) for n in dict.fromkeys((c.name1, c.name2)) if n in failed]
+            if reasons:
+                scores.unscored[c.pair_id] = "; ".join(reasons)
+        return {name: r for name, r in results.items() if name not in failed}
+
+    def _open_store(self, database: Path) -> ScoreStore | None:
+        path = store_path_for(database) if self.score_cache is True else Path(self.score_cache)
+        try:
+            return ScoreStore(path, self._model_fingerprint, self.resolution)
+        except (sqlite3.Error, OSError) as err:  # a read-only folder: score without resuming
+            self.note += f"; score store {path} unusable ({err}), scores not kept"
+            return None

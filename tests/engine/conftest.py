@@ -1,0 +1,43 @@
+"""Fixtures for the engine tests: a small random XDG model and images on disk."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+# The model tests' builders (every weight random), shared rather than copied.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "model"))
+from random_models import random_xdg  # noqa: E402
+
+from xdg_filter.model.xdg import XDGClassifier  # noqa: E402
+
+R = 56  # 4 x 4 patches: fast, and still a real pos-embed interpolation
+
+
+@pytest.fixture(scope="session")
+def sharp_xdg() -> XDGClassifier:
+    """Small XDG, every weight random, head sharpened so p(match) differs clearly per pair.
+    Do not modify it in a test."""
+    model = random_xdg(0)
+    with torch.no_grad():
+        model.classifier.proj[4].weight.mul_(50)
+    return model
+
+
+def random_pixels(count: int, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {f"{i:02d}.png": rng.integers(0, 256, (R, R, 3), dtype=np.uint8) for i in range(count)}
+
+
+@pytest.fixture
+def image_folder(tmp_path) -> Path:
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for name, pixels in random_pixels(6).items():
+        Image.fromarray(pixels).save(folder / name)
+    return folder

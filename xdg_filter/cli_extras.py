@@ -1,0 +1,87 @@
+"""``xdg-filter demo`` and ``xdg-filter weights``: parsing and printing only."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from xdg_filter.cli_common import fail
+from xdg_filter.errors import XdgFilterError
+
+
+@click.command("demo")
+@click.option(
+    "--folder",
+    type=click.Path(path_type=Path),
+    help="Build the scene here and keep it (default: a temporary folder, removed afterwards).",
+)
+@click.option(
+    "--seed", type=int, default=0, show_default=True, help="Scene seed (textures, camera jitter)."
+)
+@click.option("--json", "as_json", is_flag=True, help="Print the filter report as JSON on stdout.")
+@click.option("--quiet", "-q", is_flag=True, help="Only the verdict.")
+def demo_command(folder, seed, as_json, quiet) -> None:
+    """Render a scene with two identical buildings, match it, filter it, map before and after.
+
+    Plain mapping folds the scene (images of one building registered at the other's place);
+    the filtered database maps correctly. Exits 1 if the filter did not repair the fold.
+    """
+    import tempfile
+
+    from xdg_filter.demo.run import run_demo
+
+    say = (lambda m: None) if quiet else (lambda m: click.echo(f"xdg-filter: {m}", err=True))
+    with tempfile.TemporaryDirectory(prefix="xdg-filter-demo-") as scratch:
+        where = folder or Path(scratch) / "demo"
+        try:
+            result = run_demo(where, seed=seed, progress=say, show_progress=not quiet)
+        except XdgFilterError as err:
+            fail(err)
+        if not quiet:
+            click.echo(result.report.summary(), err=True)
+        indent = "\n" + " " * 22
+        click.echo(
+            f"demo: {len(result.scene.images)} images, {len(result.scene.pairs)} verified pairs, "
+            f"{len(result.scene.doppelganger_pairs)} of them doppelgangers (from the renderer)\n"
+            f"  unfiltered mapping: {result.unfiltered.summary().replace(chr(10), indent)}\n"
+            f"  filtered mapping:   {result.filtered.summary().replace(chr(10), indent)}",
+            err=True,
+        )
+        if as_json:
+            click.echo(json.dumps(result.report.to_json(), indent=2))
+    if not result.repaired:
+        click.echo("demo: the filtered scene is not correct; please report this", err=True)
+        sys.exit(1)
+    click.echo(
+        "demo: repaired: the fold is gone" + (f"; files in {folder}" if folder else ""), err=True
+    )
+
+
+@click.command("weights")
+@click.option(
+    "--weights",
+    type=click.Path(path_type=Path),
+    help="Check this checkpoint instead of the default search.",
+)
+@click.option(
+    "--download",
+    is_flag=True,
+    help="Download xdg.pth from the Hugging Face hub into the user cache (needs network and `pip install huggingface_hub`).",
+)
+def weights_command(weights, download) -> None:
+    """Where the XDG weights are looked for, what was found, and how to get them.
+
+    Order: --weights PATH, then $XDG_FILTER_WEIGHTS, then ~/.cache/xdg-filter/xdg.pth.
+    """
+    from xdg_filter.model.weights import describe_weights, download_weights
+
+    try:
+        if download:
+            path = download_weights()
+            click.echo(f"xdg-filter: downloaded {path}", err=True)
+        click.echo(describe_weights(weights))
+    except XdgFilterError as err:
+        fail(err)

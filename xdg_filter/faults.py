@@ -1,0 +1,19 @@
+"""Fault injection for the tests that prove crash safety: a real ``kill -9`` at a named point.
+
+Only tests set ``XDG_FILTER_FAULT=<point>`` (and, under torchrun, ``XDG_FILTER_FAULT_RANK=<rank>``
+to kill one worker only). Unset, a fault point costs one dictionary lookup.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+
+
+def fault_point(name: str) -> None:
+    """SIGKILL this process at ``name`` when the environment asks for it."""
+    if os.environ.get("XDG_FILTER_FAULT") != name:
+        return
+    rank = os.environ.get("XDG_FILTER_FAULT_RANK")
+    if rank is None or rank == os.environ.get("RANK", "0"):
+        os.kill(os.getpid(), signal.SIGKILL)

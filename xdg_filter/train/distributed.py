@@ -1,0 +1,76 @@
+"""Multi-process training through torchrun: the few collective calls the loop needs.
+
+``torchrun --nproc_per_node N -m xdg_filter train ...`` sets WORLD_SIZE, RANK and LOCAL_RANK;
+with WORLD_SIZE > 1 the loop joins a process group (NCCL on CUDA, gloo on CPU), wraps the model
+in DistributedDataParallel, gives each process every N-th pair of each planned batch, and lets
+only rank 0 write files. Without torchrun every function here is a no-op.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+
+
+@dataclass(frozen=True)
+class Processes:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def from_environment() -> Processes:
+    """The torchrun layout, or a single process when WORLD_SIZE is unset or 1."""
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if world_size <= 1:
+        return Processes()
+    return Processes(int(os.environ["RANK"]), world_size, int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def setup(processes: Processes, device: torch.device) -> torch.device:
+    """Join the process group; on CUDA each process takes GPU LOCAL_RANK. Returns its device."""
+    if not processes.distributed:
+        return device
+    if device.type == "cuda":
+        device = torch.device("cuda", processes.local_rank)
+        torch.cuda.set_device(device)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return device
+
+
+def teardown(processes: Processes) -> None:
+    if processes.distributed and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def barrier(processes: Processes) -> None:
+    if processes.distributed:
+        dist.barrier()
+
+
+def gather(processes: Processes, value: object) -> list[object]:
+    """Every process's ``value``, in rank order (a list of one without torchrun)."""
+    if not processes.distributed:
+        return [value]
+    values: list[object] = [None] * processes.world_size
+    dist.all_gather_object(values, value)
+    return values
+
+
+def mean(processes: Processes, value: float) -> float:
+    """The mean of a float over processes (for the logged loss)."""
+    if not processes.distributed:
+        return value
+    return sum(gather(processes, value)) / processes.world_size
