@@ -47,6 +47,14 @@ def evaluate() -> None:
 @click.option("--weights", type=click.Path(path_type=Path), help="XDG checkpoint for --scorer xdg.")
 @click.option("--device", default="auto", show_default=True)
 @click.option(
+    "--resolution",
+    type=click.IntRange(14),
+    default=560,
+    show_default=True,
+    help="XDG input size (a multiple of 14).",
+)
+@click.option("--batch-size", type=click.IntRange(1), help="XDG pairs per forward pass.")
+@click.option(
     "--min-inliers", type=click.IntRange(1), default=DEFAULT_MIN_INLIERS, show_default=True
 )
 @click.option(
@@ -71,6 +79,8 @@ def evaluate_pairs_command(
     scorer,
     weights,
     device,
+    resolution,
+    batch_size,
     min_inliers,
     threshold,
     plot,
@@ -87,8 +97,15 @@ def evaluate_pairs_command(
         if scores_path is not None and database is None:
             scores = read_scores_tsv(scores_path)
         elif database is not None and scores_path is None:
+            options = ScorerOptions(
+                weights=weights,
+                device=device,
+                resolution=resolution,
+                batch_size=batch_size,
+                no_score_cache=True,  # ms_per_pair must time the model, not the store
+            )
             scores, seconds, timed = score_labelled_pairs(
-                labelled, database, images, scorer, weights, device, min_inliers
+                labelled, database, images, scorer, options, min_inliers
             )
         else:
             raise click.UsageError("give exactly one of --scores FILE or --database DB")
@@ -115,7 +132,7 @@ def evaluate_pairs_command(
         click.echo(json.dumps({"labels": str(labels), **result.to_json()}, indent=2))
 
 
-def score_labelled_pairs(labelled, database, images, scorer_name, weights, device, min_inliers):
+def score_labelled_pairs(labelled, database, images, scorer_name, options, min_inliers):
     """Run a scorer on the database's candidates that carry a label; returns scores and time."""
     from xdg_filter.colmap.database import ColmapDatabase
 
@@ -125,7 +142,7 @@ def score_labelled_pairs(labelled, database, images, scorer_name, weights, devic
         image_names = db.image_names()
     wanted = {p.key for p in labelled}
     chosen = [c for c in candidates if pair_key(c.name1, c.name2) in wanted]
-    scorer = make_scorer(scorer_name, ScorerOptions(weights=weights, device=device))
+    scorer = make_scorer(scorer_name, options)
     clock = time.perf_counter()
     result = scorer.score(ScoringInputs(chosen, Path(database), images, image_names))
     return scores_by_name(chosen, result.p_match), time.perf_counter() - clock, len(chosen)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import click
@@ -137,8 +138,8 @@ def _sources(specs, roots, lists, what: str) -> list[PairSource]:
 @click.option(
     "--workers",
     type=click.IntRange(0),
-    default=4,
-    show_default=True,
+    default=min(4, os.cpu_count() or 1),
+    show_default="min(4, CPU cores)",
     help="Image-loading processes.",
 )
 @click.option(

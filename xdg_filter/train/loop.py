@@ -134,7 +134,8 @@ def train(
         bar = tqdm(
             loader,
             desc=f"epoch {epoch}/{recipe.epochs - 1}",
-            disable=not (progress and processes.is_main),
+            # None: shown on a terminal only, so logs of batch jobs are not flooded.
+            disable=None if (progress and processes.is_main) else True,
             dynamic_ncols=True,
         )
         model.train()
