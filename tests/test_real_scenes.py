@@ -1,0 +1,54 @@
+"""The weight-free scorer on the real development photos of ../shared/data (skipped without it).
+
+SIFT extraction and matching are cached in ~/.cache/xdg-filter/eval/ (the evaluation program's
+cache), so only a fresh machine pays for them (a few minutes on 2 cores).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "evaluate_real_scenes.py"
+
+
+def scene_or_skip(name: str) -> Path:
+    scene = DATA / name
+    if not (scene / "images").is_dir():
+        pytest.skip(f"real photos not available: {scene} is absent")
+    return scene
+
+
+@pytest.fixture(scope="module")
+def program():
+    spec = importlib.util.spec_from_file_location("evaluate_real_scenes", EXAMPLE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def evaluate(program, name: str, tmp_path) -> dict[str, dict]:
+    scene = scene_or_skip(name)
+    database = program.cached_database(scene, program.DEFAULT_CACHE, 1600, 8192)
+    rows = program.evaluate_scene(scene, database, tmp_path, threshold=None)
+    return {row["run"]: row for row in rows}
+
+
+@pytest.mark.slow
+def test_the_street_folds_unfiltered_and_the_geometric_scorer_unfolds_it(program, tmp_path):
+    rows = evaluate(program, "street", tmp_path)
+    misplaced, photos = map(int, rows["unfiltered"]["misplaced"].split("/"))
+    assert misplaced > photos // 3  # the two halves of the street lie on top of each other
+    misplaced, photos = map(int, rows["geometric"]["misplaced"].split("/"))
+    assert misplaced == 0 and photos == 19
+
+
+@pytest.mark.slow
+def test_the_fountain_control_loses_no_image_and_no_accuracy(program, tmp_path):
+    rows = evaluate(program, "fountain_p11", tmp_path)
+    assert rows["geometric"]["registered"] == rows["unfiltered"]["registered"] == "11"
+    for t in ("3", "5", "10", "30"):
+        assert float(rows["geometric"][f"AUC@{t}"]) >= float(rows["unfiltered"][f"AUC@{t}"]) - 1.0
