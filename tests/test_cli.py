@@ -326,3 +326,16 @@ def test_pairs_out_warns_once_about_image_names_with_spaces(synthetic, tmp_path)
     assert code == 0
     spaced = [w for w in out["warnings"] if "contain a space" in w]
     assert len(spaced) == 1 and "8 image name(s)" in spaced[0]
+
+
+def test_an_output_folder_that_cannot_be_created_is_refused_before_the_edit(
+    synthetic, scores_file, tmp_path
+):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    result = xdg(
+        synthetic.database, "--scores", scores_file, "--then-map", "--output", blocker / "models"
+    )
+    assert (
+        result.exit_code == ExitCode.MAPPING and "cannot create the model folder" in result.stderr
+    )

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from xdg_filter.colmap.database import CandidatePair, ColmapDatabase
 from xdg_filter.colmap.edit import RemoveMode, apply_edit, undo_latest
-from xdg_filter.colmap.mapping import MappingResult, copy_database, run_mapping
+from xdg_filter.colmap.mapping import MappingResult, copy_database, prepare_output, run_mapping
 from xdg_filter.errors import ImageError, ScoresError
 from xdg_filter.graph import connected_components, splits
 from xdg_filter.report import Report
@@ -90,6 +90,8 @@ def run(
     timings: dict[str, float] = {}
     clock = time.perf_counter()
     check_image_folder(options.images)
+    if options.then_map:
+        prepare_output(options.map_output)
     db = ColmapDatabase.open(
         options.database, writable=not options.dry_run, lock_timeout=options.lock_timeout
     )

@@ -7,6 +7,7 @@ the file with its own SQLite (notes §1.6).
 from __future__ import annotations
 
 import contextlib
+import os
 import shutil
 import sqlite3
 import time
@@ -94,6 +95,16 @@ def copy_database(source: Path, target: Path) -> None:
         src.close()
 
 
+def prepare_output(output: Path) -> None:
+    """Create the model folder (checked before the edit, so a bad --output edits nothing)."""
+    try:
+        output.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise MappingError(f"{output}: cannot create the model folder ({err.strerror})") from err
+    if not os.access(output, os.W_OK | os.X_OK):
+        raise MappingError(f"{output}: the model folder is not writable")
+
+
 def clear_previous_models(output: Path) -> None:
     """Remove numbered model folders of an earlier run, so no stale model is left behind."""
     if not output.is_dir():
@@ -121,9 +132,8 @@ def run_mapping(
 
     if mapper not in MAPPERS:
         raise ValueError(f"mapper must be one of {MAPPERS}")
-    output.parent.mkdir(parents=True, exist_ok=True)
+    prepare_output(output)
     clear_previous_models(output)
-    output.mkdir(exist_ok=True)
     # pycolmap checks that image_path exists even when it reads no image (extract_colors off).
     image_path = str(images) if images is not None else str(database.parent)
     start = time.perf_counter()
