@@ -16,7 +16,7 @@ from xdg_filter.cli_train import train
 from xdg_filter.colmap.edit import RemoveMode
 from xdg_filter.colmap.mapping import MAPPERS
 from xdg_filter.distributed import DistributedScorer, ShardSpec, Worker
-from xdg_filter.errors import ExitCode, XdgFilterError
+from xdg_filter.errors import ExitCode, MappingError, XdgFilterError
 from xdg_filter.evaluate.sweep import format_sweep_table
 from xdg_filter.pipeline import (
     DEFAULT_MIN_INLIERS,
@@ -376,6 +376,8 @@ def filter_command(database, **kw) -> None:
             click.echo(f"xdg-filter: warning: {warning}", err=True)
     if as_json:
         click.echo(json.dumps(report.to_json(), indent=2))
+    if report.mapping_error:
+        fail(MappingError(report.mapping_error))
 
 
 def check_usage(kw: dict) -> None:

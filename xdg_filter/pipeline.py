@@ -16,7 +16,7 @@ from pathlib import Path
 from xdg_filter.colmap.database import CandidatePair, ColmapDatabase
 from xdg_filter.colmap.edit import RemoveMode, apply_edit, undo_latest
 from xdg_filter.colmap.mapping import MappingResult, copy_database, prepare_output, run_mapping
-from xdg_filter.errors import ImageError, ScoresError
+from xdg_filter.errors import ImageError, MappingError, ScoresError
 from xdg_filter.graph import connected_components, splits
 from xdg_filter.report import Report
 from xdg_filter.scorers.base import Scorer, ScoringInputs
@@ -171,7 +171,11 @@ def run(
 
     with workdir:
         if options.then_map:
-            map_database(options, report, unfiltered_copy, progress)
+            try:
+                map_database(options, report, unfiltered_copy, progress)
+            except MappingError as err:
+                # The edit has committed: report it (and how to undo it) along with the failure.
+                report.mapping_error = str(err)
     return report
 
 

@@ -37,6 +37,7 @@ class Report:
     timings: dict[str, float] = field(default_factory=dict)
     scorer_note: str = ""
     scorer_details: dict = field(default_factory=dict)
+    mapping_error: str | None = None  # the mapper failed after the edit (exit code 12)
 
     @property
     def kept(self) -> int:
@@ -98,6 +99,7 @@ class Report:
             else {"run_id": self.edit.run_id, "undo_log": str(self.edit.undo_log)},
             "outputs": self.outputs,
             "warnings": self.warnings,
+            "mapping_error": self.mapping_error,
             "timings": {k: round(v, 3) for k, v in self.timings.items()},
         }
         if self.mapping is not None:
@@ -151,6 +153,8 @@ class Report:
             lines.append(f"              models in {self.mapping.output}")
         for key, path in self.outputs.items():
             lines.append(f"  wrote       {key}: {path}")
+        if self.mapping_error:
+            lines.append(f"  MAPPING     failed: {self.mapping_error}")
         for warning in self.warnings:
             lines.append(f"  WARNING     {warning}")
         return "\n".join(lines)
