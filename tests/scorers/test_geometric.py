@@ -161,15 +161,18 @@ def test_agreement_map_puts_the_threshold_at_the_chosen_cosine():
 
 
 # Cues measured on this scene (seed 0) that do NOT separate its doppelganger pairs, so nobody
-# re-tries them blind: (1) the fraction of an image's matched keypoints, in the grid cells its
-# inliers cover, that the pair matches (a Cui & Tan-style missing-correspondence density):
-# medians 0.63 doppelganger vs 0.62 true at an 8x8 grid, no grid from 4 to 16 separates them,
-# because true pairs here match the facade only as well (05-07 has 1 % context inliers); (2)
-# rotation and translation-direction closure of triangles (relative poses from the stored F
-# and the known K): medians 0.37 vs 0.36 and 0.49 vs 0.44 degrees, because the fold is a
-# rigid shift, a consistent world that every cycle closes. Two end-of-street views that see
-# both copies (one large, one small) left the fold and the scores as they were (19 of 120
-# doppelganger pairs removed); two views from farther back made even the known answer fold.
+# re-tries them blind. (1) Missing correspondences: true pairs have a median 48 % of their
+# inliers on the wall or ground, doppelganger pairs 0 %, but the true pairs *inside* a copy's
+# block of facade views (e.g. 03-06..09, 05-07, 15-18..20) have 0-1 %, and a per-pair
+# Cui & Tan-style cue (third-image-matched keypoints inside the other frame that the pair does
+# not match) ranks a true pair above a doppelganger pair only 62 % of the time (78 % with a
+# wider 51-degree view). (2) Rotation and translation-direction closure of triangles (relative
+# poses from the stored F and the known K): medians 0.37 vs 0.36 and 0.49 vs 0.44 degrees,
+# because the fold is a rigid shift, a consistent world that every cycle closes. (3) Scene
+# variants: finer/higher-contrast context textures or unique landmarks beside the buildings
+# keep the fold and the scores; a view wide enough for the context to match (focal <= 450)
+# removes the fold itself. The reason the neighbourhood cue fails is the dense block: almost
+# every image of copy A matches almost every image of copy B.
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
