@@ -6,7 +6,8 @@ a million pairs in well under a second.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections import deque
+from collections.abc import Hashable, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -87,34 +88,36 @@ def splits(before: Components, after: Components) -> list[tuple[int, list[int]]]
     return broken
 
 
-def locality_order(image_ids: Sequence[int], edges: Sequence[tuple[int, int]]) -> list[int]:
-    """Images ordered so that graph neighbours sit close together (Cuthill-McKee).
+def locality_order(nodes: Iterable[Hashable], edges: Iterable[tuple[Hashable, Hashable]]) -> list:
+    """Nodes ordered so that graph neighbours sit close together (Cuthill-McKee).
 
-    Breadth-first from a lowest-degree image of each component, neighbours visited by
-    ascending degree, components one after another (largest first). Along a capture path this
-    recovers the path; contiguous blocks of this order share many images.
+    Each connected component is traversed breadth-first from a least-connected node, visiting
+    neighbours by increasing degree (ties by key, so the order is deterministic). Along a
+    capture path this recovers the path; contiguous blocks of the order share many images. The
+    engine's schedule runs pairs in the reverse of this order; the torchrun split cuts it into
+    blocks.
     """
-    neighbours: dict[int, list[int]] = {int(i): [] for i in image_ids}
+    neighbours: dict = {node: set() for node in nodes}
     for a, b in edges:
-        neighbours[int(a)].append(int(b))
-        neighbours[int(b)].append(int(a))
-    degree = {i: len(n) for i, n in neighbours.items()}
-    for i in neighbours:
-        neighbours[i].sort(key=lambda j: (degree[j], j))
-    order: list[int] = []
-    seen: set[int] = set()
-    for component in connected_components(list(neighbours), edges).members:
-        start = min(component, key=lambda i: (degree[i], i))
-        queue, head = [start], 0
+        neighbours.setdefault(a, set()).add(b)
+        neighbours.setdefault(b, set()).add(a)
+
+    def rank(node):
+        return (len(neighbours[node]), node)
+
+    order: list = []
+    seen: set = set()
+    for start in sorted(neighbours, key=rank):
+        if start in seen:
+            continue
         seen.add(start)
-        while head < len(queue):
-            node = queue[head]
-            head += 1
-            for other in neighbours[node]:
-                if other not in seen:
-                    seen.add(other)
-                    queue.append(other)
-        order.extend(queue)
+        queue = deque([start])
+        while queue:
+            node = queue.popleft()
+            order.append(node)
+            fresh = sorted(neighbours[node] - seen, key=rank)
+            seen.update(fresh)
+            queue.extend(fresh)
     return order
 
 

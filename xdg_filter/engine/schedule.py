@@ -13,36 +13,16 @@ several sequences is not; the layout costs O(pairs log pairs) and nothing on the
 from __future__ import annotations
 
 import bisect
-from collections import defaultdict, deque
+from collections import defaultdict
 from collections.abc import Sequence
+
+from xdg_filter import graph
 
 
 def image_layout(pairs: Sequence[tuple[str, str]]) -> list[str]:
-    """Every image of ``pairs`` once, neighbours close together (reverse Cuthill-McKee).
-
-    Each connected component is traversed breadth-first from a least-connected image, visiting
-    neighbours by increasing degree (ties by name, so the layout is deterministic).
-    """
-    neighbours: dict[str, set[str]] = defaultdict(set)
-    for a, b in pairs:
-        neighbours[a].add(b)
-        neighbours[b].add(a)
-    by_degree = sorted(neighbours, key=lambda name: (len(neighbours[name]), name))
-    seen: set[str] = set()
-    layout: list[str] = []
-    for start in by_degree:
-        if start in seen:
-            continue
-        seen.add(start)
-        queue = deque([start])
-        while queue:
-            image = queue.popleft()
-            layout.append(image)
-            fresh = sorted(neighbours[image] - seen, key=lambda n: (len(neighbours[n]), n))
-            seen.update(fresh)
-            queue.extend(fresh)
-    layout.reverse()
-    return layout
+    """Every image of ``pairs`` once, neighbours close together (reverse Cuthill-McKee)."""
+    images = {name for pair in pairs for name in pair}
+    return graph.locality_order(images, pairs)[::-1]
 
 
 def locality_order(pairs: Sequence[tuple[str, str]]) -> list[int]:
