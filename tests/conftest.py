@@ -36,3 +36,26 @@ def demo_scene(tmp_path_factory):
     from xdg_filter.demo.build import build_demo
 
     return build_demo(tmp_path_factory.mktemp("demo") / "scene")
+
+
+@pytest.fixture(scope="session")
+def small_weights(tmp_path_factory):
+    """An XDG checkpoint of the DA3-Small config with random weights (seed 0)."""
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).parent / "model"))
+    from random_models import random_xdg
+
+    path = tmp_path_factory.mktemp("weights") / "small.pth"
+    torch.save(random_xdg(0).state_dict(), path)
+    return path
+
+
+@pytest.fixture
+def scene_copy(demo_scene, tmp_path):
+    """A private copy of the demo database (the session's scene stays untouched)."""
+    from xdg_filter.colmap.mapping import copy_database
+
+    database = tmp_path / "database.db"
+    copy_database(demo_scene.database_path, database)
+    return database

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import os
 import shutil
-import sys
 
 import pytest
-import torch
 from clirun import xdg, xdg_json
 from synthetic import file_hash
 
@@ -16,26 +13,12 @@ from xdg_filter.errors import ExitCode
 RESOLUTION = 56
 
 
-@pytest.fixture(scope="module")
-def small_weights(tmp_path_factory):
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "model"))
-    from random_models import random_xdg
-
-    path = tmp_path_factory.mktemp("weights") / "small.pth"
-    torch.save(random_xdg(1).state_dict(), path)
-    return path
-
-
 @pytest.fixture
-def scene(demo_scene, tmp_path):
+def scene(demo_scene, scene_copy, tmp_path):
     """A private copy of the demo database and images."""
-    from xdg_filter.colmap.mapping import copy_database
-
-    database = tmp_path / "database.db"
-    copy_database(demo_scene.database_path, database)
     images = tmp_path / "images"
     shutil.copytree(demo_scene.image_path, images)
-    return database, images
+    return scene_copy, images
 
 
 def run(scene, weights, *args):

@@ -10,7 +10,6 @@ import sys
 
 import numpy as np
 import pytest
-import torch
 from clirun import xdg, xdg_json
 from synthetic import file_hash
 
@@ -20,26 +19,6 @@ from xdg_filter.errors import ExitCode
 from xdg_filter.graph import images_on_several_parts, partition_pairs
 
 RESOLUTION = 56  # 4 x 4 patches: the mechanics, not the model, are under test
-
-
-@pytest.fixture(scope="module")
-def small_weights(tmp_path_factory):
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "model"))
-    from random_models import random_xdg
-
-    path = tmp_path_factory.mktemp("weights") / "small.pth"
-    torch.save(random_xdg(0).state_dict(), path)
-    return path
-
-
-@pytest.fixture
-def scene_copy(demo_scene, tmp_path):
-    """A private copy of the demo database (the session's scene stays untouched)."""
-    from xdg_filter.colmap.mapping import copy_database
-
-    database = tmp_path / "database.db"
-    copy_database(demo_scene.database_path, database)
-    return database
 
 
 @pytest.fixture(scope="module")
