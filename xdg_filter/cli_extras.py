@@ -21,13 +21,20 @@ from xdg_filter.errors import XdgFilterError
 @click.option(
     "--seed", type=int, default=0, show_default=True, help="Scene seed (textures, camera jitter)."
 )
+@click.option(
+    "--known-answer",
+    is_flag=True,
+    help="Filter with the renderer's ground truth instead of the geometric scorer.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the filter report as JSON on stdout.")
 @click.option("--quiet", "-q", is_flag=True, help="Only the verdict.")
-def demo_command(folder, seed, as_json, quiet) -> None:
+def demo_command(folder, seed, known_answer, as_json, quiet) -> None:
     """Render a scene with two identical buildings, match it, filter it, map before and after.
 
     Plain mapping folds the scene (images of one building registered at the other's place);
-    the filtered database maps correctly. Exits 1 if the filter did not repair the fold.
+    the weight-free geometric scorer (no weights, no images, no GPU) removes the doppelganger
+    pairs and the filtered database maps correctly. Exits 1 if the filter did not repair the
+    fold. About a minute on 2 CPU cores.
     """
     import tempfile
 
@@ -37,7 +44,9 @@ def demo_command(folder, seed, as_json, quiet) -> None:
     with tempfile.TemporaryDirectory(prefix="xdg-filter-demo-") as scratch:
         where = folder or Path(scratch) / "demo"
         try:
-            result = run_demo(where, seed=seed, progress=say, show_progress=not quiet)
+            result = run_demo(
+                where, seed=seed, known_answer=known_answer, progress=say, show_progress=not quiet
+            )
         except XdgFilterError as err:
             fail(err)
         if not quiet:

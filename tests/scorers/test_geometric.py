@@ -11,6 +11,7 @@ import pytest
 from xdg_filter.colmap.database import ColmapDatabase
 from xdg_filter.pipeline import FilterOptions, run
 from xdg_filter.scorers.base import ScoringInputs
+from xdg_filter.scorers.cues import consistent_inliers, diffuse, local_inliers
 from xdg_filter.scorers.geometric import GeometricScorer, agreement_to_p
 from xdg_filter.scorers.tracks import build_tracks, connected_components, read_match_graph
 
@@ -160,26 +161,16 @@ def test_agreement_map_puts_the_threshold_at_the_chosen_cosine():
     assert p.tolist() == pytest.approx([0.0, 0.4, 0.8, 0.9, 1.0])
 
 
-# Cues measured on this scene (seed 0) that do NOT separate its doppelganger pairs, so nobody
-# re-tries them blind. (1) Missing correspondences: true pairs have a median 48 % of their
-# inliers on the wall or ground, doppelganger pairs 0 %, but the true pairs *inside* a copy's
-# block of facade views (e.g. 03-06..09, 05-07, 15-18..20) have 0-1 %, and a per-pair
-# Cui & Tan-style cue (third-image-matched keypoints inside the other frame that the pair does
-# not match) ranks a true pair above a doppelganger pair only 62 % of the time (78 % with a
-# wider 51-degree view). (2) Rotation and translation-direction closure of triangles (relative
-# poses from the stored F and the known K): medians 0.37 vs 0.36 and 0.49 vs 0.44 degrees,
-# because the fold is a rigid shift, a consistent world that every cycle closes. (3) Scene
-# variants: finer/higher-contrast context textures or unique landmarks beside the buildings
-# keep the fold and the scores; a view wide enough for the context to match (focal <= 450)
-# removes the fold itself. The reason the neighbourhood cue fails is the dense block: almost
-# every image of copy A matches almost every image of copy B.
+# The demo scene is the hard case: almost every photo of copy A matches almost every photo of
+# copy B (101 of 240 pairs are doppelgangers, as strong and as track-consistent as the true
+# pairs), and the true pairs inside a copy's block of facade views have 0-1 % context inliers.
+# Cues measured on it that did NOT separate its doppelganger pairs, so nobody re-tries them
+# blind: a per-pair Cui & Tan missing-correspondence cue (AUC 0.62); rotation and
+# translation-direction closure of triangles (the fold is a rigid shift, a consistent world);
+# the footprint overlap of a pair's matches in a third image (AUC 0.54); the neighbourhood
+# cosine over all inliers and direct neighbours (the first version of this scorer: 18 of 101
+# removed, still folded). What works is the cosine over local support three hops deep.
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="known failure: in the demo, copies A and B are seen by two dense blocks of images "
-    "(101 of 240 pairs are doppelgangers, as strong and as track-consistent as true pairs); "
-    "the graph-only cues remove 18 of them and 14 true pairs, and the model stays folded",
-)
 def test_the_demo_scene_is_repaired(demo_scene, tmp_path):
     from xdg_filter.demo.build import neutralise_pairs, run_mapping
     from xdg_filter.demo.fold import fold_report
@@ -187,6 +178,9 @@ def test_the_demo_scene_is_repaired(demo_scene, tmp_path):
     inputs = _inputs(demo_scene.database_path)
     scores = GeometricScorer().score(inputs).p_match
     removed = [pair_id for pair_id, p in scores.items() if p < 0.8]
+    doppelgangers = set(demo_scene.doppelganger_pair_ids)
+    assert len(doppelgangers & set(removed)) >= 0.8 * len(doppelgangers)  # measured 92 of 101
+    assert len(set(removed) - doppelgangers) <= 5  # measured 0 of 139 true pairs
     database = tmp_path / "database.db"
     shutil.copy(demo_scene.database_path, database)
     neutralise_pairs(database, removed)
@@ -195,3 +189,50 @@ def test_the_demo_scene_is_repaired(demo_scene, tmp_path):
     )
     assert not report.folded, report.summary()
     assert report.correct, report.summary()
+
+
+@pytest.mark.slow
+def test_doppelganger_pairs_of_the_demo_have_almost_no_local_support(demo_scene):
+    """Their inliers lie on the long tracks that join the two copies' facades."""
+    inputs = _inputs(demo_scene.database_path)
+    with ColmapDatabase.open(demo_scene.database_path, writable=False) as db:
+        graph = read_match_graph(db, inputs.candidates)
+    tracks = build_tracks(graph)
+    fraction = local_inliers(graph, tracks, 0.75, clean=True) / graph.num_inliers
+    doppelganger = np.isin(graph.pair_ids, list(demo_scene.doppelganger_pair_ids))
+    assert np.median(fraction[doppelganger]) < 0.05  # measured 0.006
+    assert np.median(fraction[~doppelganger]) > 0.2  # measured 0.28
+
+
+def test_local_inliers_at_the_full_quantile_are_the_consistent_inliers(synthetic):
+    inputs = _inputs(synthetic.database)
+    with ColmapDatabase.open(synthetic.database, writable=False) as db:
+        graph = read_match_graph(db, inputs.candidates)
+    tracks = build_tracks(graph)
+    assert (
+        local_inliers(graph, tracks, 1.0, clean=True) == consistent_inliers(graph, tracks)
+    ).all()
+
+
+def test_diffusion_reaches_exactly_as_many_hops_as_asked():
+    chain = np.zeros((4, 4), dtype=np.float32)
+    for i in range(3):
+        chain[i, i + 1] = chain[i + 1, i] = 2.0
+    one, two, three = (diffuse(chain, hops) for hops in (1, 2, 3))
+    for reach in (one, two, three):
+        assert np.allclose(reach, reach.T) and (np.diag(reach) == 0).all()
+    assert one[0, 1] == pytest.approx(2.0 / np.sqrt(2.0 * 4.0)) and one[0, 2] == 0.0
+    assert two[0, 2] > 0.0 and two[0, 3] == 0.0
+    assert three[0, 3] > 0.0
+    # An isolated image reaches nobody, and nobody reaches it.
+    isolated = np.zeros((5, 5), dtype=np.float32)
+    isolated[:4, :4] = chain
+    assert not diffuse(isolated, 3)[4].any() and not diffuse(isolated, 3)[:, 4].any()
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"hops": 0}, {"local_quantile": 0.0}, {"local_quantile": 1.5}, {"rounds": 0}]
+)
+def test_settings_out_of_range_are_refused(kwargs):
+    with pytest.raises(ValueError):
+        GeometricScorer(**kwargs)

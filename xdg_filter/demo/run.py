@@ -14,6 +14,7 @@ from xdg_filter.pipeline import FilterOptions, run
 from xdg_filter.report import Report
 from xdg_filter.scorers import Scorer
 from xdg_filter.scorers.file import FileScorer
+from xdg_filter.scorers.geometric import GeometricScorer
 
 
 @dataclass
@@ -37,19 +38,23 @@ def run_demo(
     scorer: Scorer | None = None,
     *,
     seed: int = 0,
+    known_answer: bool = False,
     progress=lambda message: None,
     show_progress: bool = True,
 ) -> DemoResult:
     """Build the scene in ``folder``, filter it with ``scorer``, map before and after.
 
-    Without a scorer the generator's known answer is applied through a score file.
+    ``scorer`` defaults to the weight-free geometric scorer, which needs only the database;
+    ``known_answer=True`` applies the renderer's ground truth through a score file instead.
     """
     progress(f"rendering the demo scene and matching it with pycolmap SIFT in {folder}")
     scene = build_demo(folder, SceneOptions(seed=seed))
-    if scorer is None:
+    if known_answer:
         known = folder / "known_scores.tsv"
         write_known_scores(scene, known)
         scorer = FileScorer([known], note="the generator's known answer, applied with --scores")
+    elif scorer is None:
+        scorer = GeometricScorer()
     options = FilterOptions(
         database=scene.database_path,
         images=scene.image_path,

@@ -7,6 +7,9 @@
 * :func:`neighbourhood_agreement` — graph structure, the image-level form of the
   missing-correspondence argument (Zach et al. CVPR 2008; Cui & Tan ICCV 2015): two images that
   see the same surface also agree on which *other* images they match and how strongly.
+* :func:`local_inliers` and :func:`diffuse` — what that agreement is measured on: the view
+  graph of *local* support (inliers on tracks no longer than most tracks), compared a few hops
+  deep (Wilson & Snavely ICCV 2013 judge repeated structure by its local context the same way).
 """
 
 from __future__ import annotations
@@ -86,6 +89,47 @@ def consistent_inliers(graph: MatchGraph, tracks: Tracks) -> np.ndarray:
     """
     clean = ~tracks.conflicting[tracks.track_of_match]
     return np.bincount(graph.pair_index, clean, graph.pair_ids.size)
+
+
+def local_inliers(graph: MatchGraph, tracks: Tracks, quantile: float, clean: bool) -> np.ndarray:
+    """Per pair: inliers on *local* tracks, those no longer than ``quantile`` of all tracks.
+
+    Repeated structure lengthens its tracks: the facade that two copies share is one track
+    across the images of both copies, while the context around each copy is seen only by the
+    images near it (demo scene: median track length 17 on the facades, 5 on the context).
+    A doppelganger pair's inliers lie almost only on such long tracks, so its local support
+    is near zero, and so is a true wide-baseline pair's: which of the two a pair is, only the
+    graph of local support can tell (:func:`diffuse`). ``clean`` also drops conflicting tracks.
+    """
+    if tracks.length.size == 0:
+        return np.zeros(graph.pair_ids.size)
+    limit = np.quantile(tracks.length, quantile)
+    local = tracks.length[tracks.track_of_match] <= limit
+    if clean:
+        local &= ~tracks.conflicting[tracks.track_of_match]
+    return np.bincount(graph.pair_index, local, graph.pair_ids.size)
+
+
+def diffuse(weight: np.ndarray, hops: int) -> np.ndarray:
+    """``S + S^2 + ... + S^hops`` for ``S = D^-1/2 W D^-1/2``, with a zero diagonal.
+
+    Row i says how strongly image i reaches every other image in up to ``hops`` steps of the
+    (local) view graph. Two images of one copy are a few steps apart along the photos that
+    link them through their context, so their rows overlap; a doppelganger pair joins two
+    images whose local neighbourhoods lie on two different copies. The symmetric
+    normalisation keeps the result symmetric and a well-matched image from dominating.
+    Dense (N, N): hops - 1 matrix products (0.6 s each at N = 4,000 on 2 cores).
+    """
+    degree = weight.sum(axis=1, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        scale = np.where(degree > 0, 1.0 / np.sqrt(degree), 0.0).astype(np.float32)
+    step = weight * scale[:, None] * scale[None, :]
+    power, total = step, step.copy()
+    for _ in range(hops - 1):
+        power = power @ step
+        total += power
+    np.fill_diagonal(total, 0.0)
+    return total
 
 
 def view_graph(pair_images: np.ndarray, pair_weight: np.ndarray, num_images: int) -> np.ndarray:

@@ -10,17 +10,25 @@ else. What it computes, per candidate pair (i, j):
    does not. A pair's *support* is its inliers on non-conflicting tracks; doppelganger pairs,
    made of repeated structure, lose most of theirs (street: true pairs 73-86 %, far pairs
    40-70 % consistent).
-2. **Neighbourhood agreement.** Two images that see the same surface also agree on which
-   *other* images they match, and how strongly; a doppelganger pair joins two images whose
-   other partners lie on two different copies. This is the image-level form of the
-   missing-correspondence argument (Zach et al. CVPR 2008, Cui & Tan ICCV 2015): what i
-   matches with its neighbours is *missing* from j's matches. Measured as the cosine of the
-   rows of i and j of the support-weighted view graph over third images only
-   (:func:`~xdg_filter.scorers.cues.neighbourhood_agreement`): a pair cannot vouch for itself.
-3. **Reweighting** (graph structure). Doppelganger edges pollute the rows they are compared
-   with; a dense fold (a street of identical facades, where every pair of 19 photos matches)
-   lifts every cosine. So the cue is iterated: each round weighs every edge by how far its
-   last score is from a removal (``min(1, p / 0.8)``) and recomputes, ``rounds`` times.
+2. **Local support.** Repeated structure also lengthens its tracks: one facade track runs
+   through the images of both copies, while the context around each copy is seen only by the
+   photos near it. Only inliers on tracks no longer than ``local_quantile`` (0.75) of all
+   tracks count as a pair's *local* support (:func:`~xdg_filter.scorers.cues.local_inliers`;
+   demo scene: facade tracks median length 17, context tracks 5).
+3. **Neighbourhood agreement, a few hops deep.** Two images that see the same surface also
+   agree on which *other* images they reach through local support; a doppelganger pair joins
+   two images whose neighbourhoods lie on two different copies. This is the image-level form
+   of the missing-correspondence argument (Zach et al. CVPR 2008, Cui & Tan ICCV 2015) and of
+   judging repeated structure by its local context (Wilson & Snavely ICCV 2013). Measured as
+   the cosine, over third images only, of the rows of ``S + S^2 + S^3`` (``hops`` = 3, ``S``
+   the normalised local view graph, :func:`~xdg_filter.scorers.cues.diffuse`): two photos of
+   one copy taken far apart share no local inliers but are linked through the photos between
+   them; a pair cannot vouch for itself. Then **reweighting**: doppelganger edges pollute the
+   rows they are compared with (in the demo every photo of copy A matches every photo of copy
+   B), so each round weighs every edge by how far its last score is from a removal
+   (``min(1, p / 0.8)``) and recomputes, ``rounds`` (5) times; the scores settle by round 3
+   and stay put to round 20 (measured on four demo seeds). Without reweighting the demo
+   keeps every doppelganger pair.
 4. **Silence without evidence.** A cosine needs neighbourhoods: a pair is judged only when
    both images close a triangle of the view graph without each other (a chain of sequential
    matches closes none) and both have at least ``min_neighbours`` (3) *effective* other
@@ -37,6 +45,14 @@ The cosine becomes p(match) by a fixed monotone map with ``p(agreement) = 0.8``:
 tau = 0.8 removes exactly the pairs whose rows agree less than ``agreement`` (default 0.5,
 rows at more than 60 degrees: "more unlike than alike"), and p is piecewise linear on either
 side (p(0) = 0, p(1) = 1). The constant was chosen from that reading, not fitted to a scene.
+
+How sensitive the defaults are (measured; the README has the table): ``hops`` 3 and
+``local_quantile`` 0.75 repair the demo (seeds 0-3) and the street and keep the fountain and
+the temple; ``hops`` 2 leaves the demo folded (it also removes true wide-baseline pairs inside a
+copy), ``hops`` 4 leaves the demo and the street folded (rows spread over both copies), and
+``local_quantile`` 0.9 lets the facade tracks count as local. ``local_quantile=None, hops=1``
+compares direct neighbours over all consistent inliers, as the first version of this scorer did
+(which left the demo folded).
 """
 
 from __future__ import annotations
@@ -47,7 +63,9 @@ from xdg_filter.colmap.database import ColmapDatabase
 from xdg_filter.scorers.base import PairScores, ScoringInputs
 from xdg_filter.scorers.cues import (
     consistent_inliers,
+    diffuse,
     effective_neighbours,
+    local_inliers,
     neighbourhood_agreement,
     triangle_evidence,
     unique_track_fraction,
@@ -69,9 +87,11 @@ class GeometricScorer:
     """p(match) from the view graph's neighbourhood agreement (see the module docstring).
 
     ``agreement``: the cosine at which p = 0.8 (default 0.5). ``rounds``: reweighting rounds
-    (default 5; 1 = no reweighting). ``use_unique_tracks``: multiply in Yan 2017's unique-track
-    cue with ``min_track_length`` (3, as the paper) and ``alpha`` (1.0: an image joins the
-    iconic set while it sees more new tracks than covered ones).
+    (default 5; 1 = no reweighting). ``local_quantile``: tracks up to this quantile of track
+    length are local support (default 0.75; None: every inlier). ``hops``: how many steps of
+    the local view graph a neighbourhood spans (default 3). ``use_unique_tracks``: multiply in
+    Yan 2017's unique-track cue with ``min_track_length`` (3, as the paper) and ``alpha`` (1.0:
+    an image joins the iconic set while it sees more new tracks than covered ones).
     """
 
     name = "geometric"
@@ -87,11 +107,17 @@ class GeometricScorer:
         alpha: float = 1.0,
         consistent_only: bool = True,
         min_neighbours: float = 3.0,
+        local_quantile: float | None = 0.75,
+        hops: int = 3,
     ):
         if not 0.0 < agreement < 1.0:
             raise ValueError(f"agreement must be in (0, 1), got {agreement}")
         if rounds < 1:
             raise ValueError(f"rounds must be >= 1, got {rounds}")
+        if hops < 1:
+            raise ValueError(f"hops must be >= 1, got {hops}")
+        if local_quantile is not None and not 0.0 < local_quantile <= 1.0:
+            raise ValueError(f"local_quantile must be in (0, 1], got {local_quantile}")
         self.agreement = agreement
         self.rounds = rounds
         self.use_unique_tracks = use_unique_tracks
@@ -99,9 +125,17 @@ class GeometricScorer:
         self.alpha = alpha
         self.consistent_only = consistent_only
         self.min_neighbours = min_neighbours
+        self.local_quantile = local_quantile
+        self.hops = hops
         self.note = (
             f"weight-free neighbourhood agreement of the view graph: p = 0.8 at cosine "
-            f"{agreement:g} (tau 0.8 keeps its meaning), {rounds} reweighting rounds"
+            f"{agreement:g} (tau 0.8 keeps its meaning), "
+            + (
+                "all inliers"
+                if local_quantile is None
+                else f"inliers on tracks up to the {local_quantile:g} length quantile"
+            )
+            + f", {hops} hop(s), {rounds} reweighting rounds"
             + (", times Yan 2017 unique-track fraction" if use_unique_tracks else "")
         )
 
@@ -125,16 +159,18 @@ class GeometricScorer:
         judged = triangle_evidence(base, pairs) & (
             effective_neighbours(base, pairs, support) >= self.min_neighbours
         )
-        pair_weight = support
-        weight, p = base, np.ones(pairs.shape[0])
+        if self.local_quantile is None:
+            local = support
+        else:
+            local = local_inliers(graph, tracks, self.local_quantile, self.consistent_only)
+        local = local.astype(np.float32)
+        weight, p = view_graph(pairs, local, graph.num_images), np.ones(pairs.shape[0])
         for _ in range(self.rounds):
-            cosine = neighbourhood_agreement(weight, pairs, pair_weight)
+            reach = diffuse(weight, self.hops)
+            cosine = neighbourhood_agreement(reach, pairs, reach[pairs[:, 0], pairs[:, 1]])
             p = np.where(judged, agreement_to_p(cosine, self.agreement), 1.0)
             scale = np.minimum(1.0, p / KEEP_THRESHOLD).astype(np.float32)
-            pair_weight = support * scale
-            weight = base.copy()
-            weight[pairs[:, 0], pairs[:, 1]] = pair_weight
-            weight[pairs[:, 1], pairs[:, 0]] = pair_weight
+            weight = view_graph(pairs, local * scale, graph.num_images)
         if self.use_unique_tracks:
             unique, counted = unique_track_fraction(
                 graph, tracks, min_track_length=self.min_track_length, alpha=self.alpha
