@@ -132,3 +132,13 @@ def test_uint8_and_float_images_give_the_same_role_tokens(sharp_xdg, pixels):
     uint8 = torch.from_numpy(np.stack(list(pixels.values())[:2])).permute(0, 3, 1, 2)
     with torch.inference_mode():
         torch.testing.assert_close(engine.role_tokens(uint8), engine.role_tokens(uint8 / 255))
+
+
+@pytest.mark.slow
+def test_torch_compile_gives_the_same_scores(sharp_xdg, pixels):
+    """``--compile`` (torch.compile with inductor), here on the CPU: same p(match) as eager."""
+    pairs = keyed_pairs()
+    eager = run(PairEngine(sharp_xdg, batch_size=4), pairs, MemoryImages(pixels))
+    compiled = run(PairEngine(sharp_xdg, batch_size=4, compile=True), pairs, MemoryImages(pixels))
+    assert compiled.keys() == eager.keys()
+    assert max(abs(compiled[k] - eager[k]) for k in eager) <= 1e-5
