@@ -169,7 +169,9 @@ def test_agreement_map_puts_the_threshold_at_the_chosen_cosine():
 # translation-direction closure of triangles (the fold is a rigid shift, a consistent world);
 # the footprint overlap of a pair's matches in a third image (AUC 0.54); the neighbourhood
 # cosine over all inliers and direct neighbours (the first version of this scorer: 18 of 101
-# removed, still folded). What works is the cosine over local support three hops deep.
+# removed, still folded); a soft IDF weight per track (log N / length) instead of the hard
+# length quantile (0-19 of 101 removed). What works is the cosine over local support, three hops
+# deep (cues.local_inliers, cues.diffuse).
 @pytest.mark.slow
 def test_the_demo_scene_is_repaired(demo_scene, tmp_path):
     from xdg_filter.demo.build import neutralise_pairs, run_mapping
