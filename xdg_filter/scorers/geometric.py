@@ -164,13 +164,12 @@ class GeometricScorer:
         else:
             local = local_inliers(graph, tracks, self.local_quantile, self.consistent_only)
         local = local.astype(np.float32)
-        weight, p = view_graph(pairs, local, graph.num_images), np.ones(pairs.shape[0])
+        scale = np.ones(pairs.shape[0], dtype=np.float32)
         for _ in range(self.rounds):
-            reach = diffuse(weight, self.hops)
+            reach = diffuse(view_graph(pairs, local * scale, graph.num_images), self.hops)
             cosine = neighbourhood_agreement(reach, pairs, reach[pairs[:, 0], pairs[:, 1]])
             p = np.where(judged, agreement_to_p(cosine, self.agreement), 1.0)
             scale = np.minimum(1.0, p / KEEP_THRESHOLD).astype(np.float32)
-            weight = view_graph(pairs, local * scale, graph.num_images)
         if self.use_unique_tracks:
             unique, counted = unique_track_fraction(
                 graph, tracks, min_track_length=self.min_track_length, alpha=self.alpha
