@@ -40,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from xdg_filter.engine import FolderImages, PairEngine  # noqa: E402
 from xdg_filter.model.da3 import DA3_CONFIGS  # noqa: E402
 from xdg_filter.model.preprocess import load_image, to_tensor  # noqa: E402
+from xdg_filter.model.random_weights import randomise_  # noqa: E402
 from xdg_filter.model.xdg import XDGClassifier, XDGConfig  # noqa: E402
 
 # (config@resolution, images, degree, naive pairs): ~8 minutes in all on 2 shared cores, where
@@ -54,19 +55,10 @@ BF16_DENSE_PEAK_TFLOPS |= {"L40S": 362.0, "A10": 125.0, "L4": 121.0, "3090": 71.
 
 
 def random_xdg(backbone: str, seed: int = 0) -> XDGClassifier:
-    """Every weight random (norms and LayerScales near 1), as tests/model/random_models.py."""
+    """Every weight random (norms and LayerScales near 1), the head sharpened."""
     torch.manual_seed(seed)
-    model = XDGClassifier(XDGConfig(backbone=backbone)).eval()
-    generator = torch.Generator().manual_seed(seed)
+    model = randomise_(XDGClassifier(XDGConfig(backbone=backbone)), seed).eval()
     with torch.no_grad():
-        for name, parameter in model.named_parameters():
-            noise = torch.randn(parameter.shape, generator=generator)
-            if name.endswith("gamma") or ("norm" in name and name.endswith("weight")):
-                parameter.copy_(1 + 0.2 * noise)
-            elif name.endswith(("cls_token", "camera_token", "pos_embed")):
-                parameter.copy_(noise)
-            else:
-                parameter.copy_(0.02 * noise)
         model.classifier.proj[4].weight.mul_(50)
     return model
 
