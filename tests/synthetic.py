@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pycolmap
 
-from xdg_filter.colmap.database import connect
+from xdg_filter.colmap.database import open_read_only
 
 
 @dataclass(frozen=True)
@@ -89,7 +89,8 @@ def build_synthetic_doppelgangers(
 
 def row_hashes(database: Path) -> dict[str, dict[int, str]]:
     """sha256 of every row of matches and two_view_geometries, by pair_id (all columns)."""
-    conn = connect(database, writable=False, lock_timeout=1.0)
+    reader = open_read_only(database, lock_timeout=1.0)
+    conn = reader.connection
     try:
         hashes = {}
         for table in ("matches", "two_view_geometries"):
@@ -99,7 +100,7 @@ def row_hashes(database: Path) -> dict[str, dict[int, str]]:
             }
         return hashes
     finally:
-        conn.close()
+        reader.close()
 
 
 def file_hash(path: Path) -> str:
@@ -108,13 +109,14 @@ def file_hash(path: Path) -> str:
 
 def known_answer_scores(scene: SyntheticDoppelgangers, path: Path, dop: float = 0.1) -> Path:
     """A score file: p=dop for the injected pairs, 0.95 for every other verified pair."""
-    conn = connect(scene.database, writable=False, lock_timeout=1.0)
+    reader = open_read_only(scene.database, lock_timeout=1.0)
+    conn = reader.connection
     names = dict(conn.execute("SELECT image_id, name FROM images"))
     lines = ["image1\timage2\tp_match"]
     for (pair_id,) in conn.execute("SELECT pair_id FROM two_view_geometries WHERE rows > 0"):
         a, b = names[pair_id // 2147483647], names[pair_id % 2147483647]
         p = dop if frozenset((a, b)) in scene.injected_set else 0.95
         lines.append(f"{a}\t{b}\t{p}")
-    conn.close()
+    reader.close()
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path

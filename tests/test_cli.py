@@ -336,6 +336,4 @@ def test_an_output_folder_that_cannot_be_created_is_refused_before_the_edit(
     result = xdg(
         synthetic.database, "--scores", scores_file, "--then-map", "--output", blocker / "models"
     )
-    assert (
-        result.exit_code == ExitCode.MAPPING and "cannot create the model folder" in result.stderr
-    )
+    assert result.exit_code == ExitCode.USAGE and "cannot create the model folder" in result.stderr

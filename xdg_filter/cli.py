@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import click
@@ -16,9 +15,10 @@ from xdg_filter.cli_train import train
 from xdg_filter.colmap.edit import RemoveMode
 from xdg_filter.colmap.mapping import MAPPERS
 from xdg_filter.distributed import DistributedScorer, ShardSpec, Worker
-from xdg_filter.errors import ExitCode, MappingError, XdgFilterError
+from xdg_filter.errors import Interrupted, MappingError, XdgFilterError, exit_code_table
 from xdg_filter.evaluate.sweep import format_sweep_table
 from xdg_filter.pipeline import (
+    DEFAULT_LOCK_TIMEOUT,
     DEFAULT_MIN_INLIERS,
     DEFAULT_THRESHOLD,
     FilterOptions,
@@ -44,10 +44,14 @@ its p(match) < --threshold (default {DEFAULT_THRESHOLD}): a HIGHER threshold rem
 Before the database changes, every row that will change is written to an undo log beside it
 (DATABASE.xdg-undo.sqlite); the edit itself is atomic.
 
-The summary goes to stderr; --json prints one JSON object on stdout. Exit codes: 0 done,
-2 bad usage, 3 database missing, 4 not SQLite, 5 not a COLMAP database, 6 database locked,
-7 read-only, 8 image problem, 9 score file problem, 10 undo refused, 11 weights, 12 mapper
-failed, 130 interrupted (nothing is edited before the atomic edit step).
+Every path the run writes is checked before anything is scored: none may be the database,
+its -wal/-shm/-journal, the undo log or the score store, and --output replaces only model
+folders that xdg-filter wrote itself (--overwrite for others).
+
+The summary goes to stderr; --json prints one JSON object on stdout. Exit codes:
+
+\b
+{exit_code_table()}
 
 Other commands: demo, evaluate pairs, evaluate model, weights (`xdg-filter COMMAND --help`).
 """
@@ -120,7 +124,9 @@ def main() -> None:
     help="With --remove-mode delete: also delete the raw matches rows.",
 )
 @click.option(
-    "--dry-run", is_flag=True, help="Score and report; the database file stays byte-identical."
+    "--dry-run",
+    is_flag=True,
+    help="Score and report; the database file stays byte-identical. With --undo: say what would be restored.",
 )
 @click.option(
     "--undo",
@@ -161,6 +167,11 @@ def main() -> None:
     "--output",
     type=click.Path(path_type=Path),
     help="Where --then-map writes models (OUTPUT/0, OUTPUT/1, ...). Default: sparse-xdg/ next to the database.",
+)
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="With --then-map: replace numbered model folders in --output that xdg-filter did not write (by default it refuses; its own earlier models are always replaced, nothing else is touched).",
 )
 @click.option(
     "--mapper",
@@ -247,7 +258,7 @@ def main() -> None:
 @click.option(
     "--lock-timeout",
     type=click.FloatRange(0),
-    default=5.0,
+    default=DEFAULT_LOCK_TIMEOUT,
     show_default=True,
     help="Seconds to wait for another process's write lock.",
 )
@@ -263,24 +274,7 @@ def filter_command(database, **kw) -> None:
     check_usage(kw)
     try:
         if kw["do_undo"]:
-            result = undo(database, force=kw["force"], lock_timeout=kw["lock_timeout"])
-            payload = {
-                "database": str(database),
-                "undone_run": result.run_id,
-                "pairs_restored": result.pairs,
-                "remove_mode": result.remove_mode,
-                "runs_left": result.runs_left,
-                "undo_log": str(result.undo_log),
-            }
-            if not quiet:
-                click.echo(
-                    f"xdg-filter: restored {result.pairs} pair(s) of run {result.run_id} "
-                    f"({result.remove_mode}) in {database}; {result.runs_left} earlier run(s) "
-                    "left to undo",
-                    err=True,
-                )
-            if as_json:
-                click.echo(json.dumps(payload, indent=2))
+            undo_handler(database, kw, quiet=quiet, as_json=as_json)
             return
         options = FilterOptions(
             database=database,
@@ -302,6 +296,9 @@ def filter_command(database, **kw) -> None:
             verbose=kw["verbose"],
             progress=not quiet,
             lock_timeout=kw["lock_timeout"],
+            overwrite=kw["overwrite"],
+            reads=tuple(Path(p) for p in kw["scores"]),
+            score_store=None if kw["no_score_cache"] else kw["score_cache"],
         )
         scorer_options = ScorerOptions(
             scores=kw["scores"],
@@ -367,8 +364,9 @@ def filter_command(database, **kw) -> None:
     except XdgFilterError as err:
         fail(err)
     except KeyboardInterrupt:
-        click.echo("xdg-filter: interrupted; the database was not edited", err=True)
-        sys.exit(int(ExitCode.INTERRUPTED))
+        # Only the steps before the edit let a bare Ctrl-C through (run() says what the edit
+        # did once it has begun).
+        fail(Interrupted("interrupted before the edit: the database is unchanged"))
     if not quiet:
         click.echo(report.summary(), err=True)
     elif report.warnings:
@@ -378,6 +376,38 @@ def filter_command(database, **kw) -> None:
         click.echo(json.dumps(report.to_json(), indent=2))
     if report.mapping_error:
         fail(MappingError(report.mapping_error))
+
+
+def undo_handler(database: Path, kw: dict, *, quiet: bool, as_json: bool) -> None:
+    result = undo(
+        database, force=kw["force"], dry_run=kw["dry_run"], lock_timeout=kw["lock_timeout"]
+    )
+    payload = {
+        "database": str(database),
+        "undone_run": result.run_id,
+        "pairs_restored": 0 if result.dry_run else result.pairs,
+        "remove_mode": result.remove_mode,
+        "runs_left": result.runs_left,
+        "undo_log": str(result.undo_log),
+    }
+    if result.dry_run:
+        payload["dry_run"] = True
+        payload["pairs_to_restore"] = result.pairs
+    if not quiet:
+        if result.dry_run:
+            text = (
+                f"xdg-filter: --dry-run: would restore {result.pairs} pair(s) of run "
+                f"{result.run_id} ({result.remove_mode}) in {database}; nothing was changed"
+            )
+        else:
+            text = (
+                f"xdg-filter: restored {result.pairs} pair(s) of run {result.run_id} "
+                f"({result.remove_mode}) in {database}; {result.runs_left} earlier run(s) "
+                "left to undo"
+            )
+        click.echo(text + (f" ({result.note})" if result.note else ""), err=True)
+    if as_json:
+        click.echo(json.dumps(payload, indent=2))
 
 
 def check_usage(kw: dict) -> None:
@@ -402,6 +432,10 @@ def check_usage(kw: dict) -> None:
         )
     if kw["force"] and not kw["do_undo"]:
         usage("--force only applies to --undo")
+    if kw["overwrite"] and not kw["then_map"]:
+        usage("--overwrite only applies to --then-map (the model folders in --output)")
+    if kw["do_undo"] and (kw["then_map"] or kw["scores_out"] or kw["pairs_out"] or kw["graph_png"]):
+        usage("--undo restores the database only; it writes no outputs and maps nothing")
     if kw["resolution"] % 14:
         usage(f"--resolution must be a multiple of 14 (the ViT patch size), got {kw['resolution']}")
 

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from xdg_filter.colmap.database import CandidatePair
-from xdg_filter.errors import ExitCode, XdgFilterError
+from xdg_filter.errors import UsageError
 from xdg_filter.graph import partition_pairs
 from xdg_filter.scorers.base import PairScores, Scorer, ScoringInputs
 
@@ -45,10 +45,9 @@ def shard_of(
 
 def check_splittable(scorer: Scorer) -> None:
     if not getattr(scorer, "per_pair", False):
-        raise XdgFilterError(
+        raise UsageError(
             f"the {scorer.name} scorer judges each pair from the whole match graph, so its work "
-            "cannot be split across workers; run it in one process (it is fast)",
-            ExitCode.USAGE,
+            "cannot be split across workers; run it in one process (it is fast)"
         )
 
 
@@ -63,11 +62,9 @@ class ShardSpec:
         try:
             k, n = (int(x) for x in text.split("/"))
         except ValueError:
-            raise XdgFilterError(
-                f"--shard {text!r}: expected K/N, e.g. 3/8", ExitCode.USAGE
-            ) from None
+            raise UsageError(f"--shard {text!r}: expected K/N, e.g. 3/8") from None
         if not 1 <= k <= n:
-            raise XdgFilterError(f"--shard {text}: need 1 <= K <= N", ExitCode.USAGE)
+            raise UsageError(f"--shard {text}: need 1 <= K <= N")
         return cls(k - 1, n)
 
     def header(self, candidates: Sequence[CandidatePair]) -> str:

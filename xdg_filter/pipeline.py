@@ -1,7 +1,10 @@
-"""One filter run, in order: database -> candidates -> scores -> decisions -> edit -> mapping.
+"""One filter run as a chain of steps, each returning its result:
 
-Nothing here parses options or prints; the CLI does that. Each step is a call into the room
-that owns it, and the results flow one way into the :class:`~xdg_filter.report.Report`.
+    check outputs -> list candidates -> score -> decide -> write outputs -> edit -> map
+
+:func:`run` calls them in order and builds the :class:`~xdg_filter.report.Report` once, at the
+end, from what they returned. Nothing here parses options or prints; the CLI does that. Every
+path the run will write is checked before anything is scored (:mod:`xdg_filter.outputs`).
 """
 
 from __future__ import annotations
@@ -9,21 +12,38 @@ from __future__ import annotations
 import math
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from xdg_filter.colmap.database import CandidatePair, ColmapDatabase
-from xdg_filter.colmap.edit import RemoveMode, apply_edit, undo_latest
-from xdg_filter.colmap.mapping import MappingResult, copy_database, prepare_output, run_mapping
-from xdg_filter.errors import ImageError, MappingError, ScoresError
-from xdg_filter.graph import connected_components, splits
+from xdg_filter.colmap.database import CandidatePair, ColmapDatabase, PairListing
+from xdg_filter.colmap.edit import (
+    EditInterrupted,
+    EditResult,
+    RemoveMode,
+    apply_edit,
+    undo_command,
+    undo_latest,
+)
+from xdg_filter.colmap.mapping import (
+    MappingResult,
+    check_model_output,
+    copy_database,
+    database_tables,
+    run_mapping,
+)
+from xdg_filter.errors import ImageError, Interrupted, MappingError, ScoresError, UsageError
+from xdg_filter.graph import Components, connected_components, splits
+from xdg_filter.outputs import PICTURE_SUFFIXES, Output, check_outputs, protected_files
 from xdg_filter.report import Report
-from xdg_filter.scorers.base import Scorer, ScoringInputs
-from xdg_filter.scorers.file import check_tsv_safe, write_scores
+from xdg_filter.scorers.base import PairScores, Scorer, ScoringInputs
+from xdg_filter.scorers.file import check_tsv_safe, format_scores
 
 DEFAULT_THRESHOLD = 0.8
 DEFAULT_MIN_INLIERS = 15  # IncrementalPipelineOptions.min_num_matches
+DEFAULT_LOCK_TIMEOUT = 5.0  # seconds to wait for another process's write lock
+
+ScorerOrFactory = Scorer | Callable[[], Scorer]
 
 
 @dataclass
@@ -40,14 +60,18 @@ class FilterOptions:
     graph_png: Path | None = None
     then_map: bool = False
     output: Path | None = None
+    overwrite: bool = False  # --output may replace numbered model folders we did not write
     mapper: str = "incremental"
     compare: bool = False
     num_threads: int = -1
     seed: int = 0
     verbose: bool = False
     progress: bool = True  # tqdm bars on stderr (shown only on a terminal)
-    lock_timeout: float = 5.0
+    lock_timeout: float = DEFAULT_LOCK_TIMEOUT
     run_info: dict = field(default_factory=dict)
+    # Files the scorer reads (--scores) and the score store it writes: never outputs.
+    reads: tuple[Path, ...] = ()
+    score_store: Path | None = None
 
     def __post_init__(self) -> None:
         self.database = Path(self.database)
@@ -65,10 +89,362 @@ class FilterOptions:
     def map_output(self) -> Path:
         return self.output or self.database.parent / "sparse-xdg"
 
+    @property
+    def unfiltered_output(self) -> Path:
+        output = self.map_output
+        return output.with_name(output.name + "-unfiltered")
 
-def decide(candidates: list[CandidatePair], p_match: dict[int, float], threshold: float):
+
+# -- the steps -------------------------------------------------------------------------------
+
+
+def planned_outputs(options: FilterOptions) -> list[Output]:
+    """Every path this run will write."""
+    outputs = []
+    if options.scores_out is not None:
+        outputs.append(Output("--scores-out", Path(options.scores_out)))
+    if options.pairs_out is not None:
+        for kind in ("kept", "removed"):
+            outputs.append(Output("--pairs-out", Path(f"{options.pairs_out}.{kind}.txt")))
+    if options.graph_png is not None:
+        outputs.append(Output("--graph-png", Path(options.graph_png), suffixes=PICTURE_SUFFIXES))
+    if options.score_store is not None:
+        outputs.append(Output("--score-cache", Path(options.score_store), sqlite=True))
+    if options.then_map:
+        outputs.append(Output("--output", options.map_output, folder=True))
+        if options.compare:
+            outputs.append(Output("--output (unfiltered)", options.unfiltered_output, folder=True))
+    return outputs
+
+
+def check_run_outputs(options: FilterOptions) -> None:
+    """Refuse (exit 2) before anything is scored any output that is unsafe or unwritable."""
+    protected = protected_files(options.database, None, options.reads)
+    check_outputs(planned_outputs(options), protected)
+    if options.then_map:
+        check_model_output(options.map_output, options.overwrite)
+        if options.compare:
+            check_model_output(options.unfiltered_output, options.overwrite)
+
+
+@dataclass(frozen=True)
+class Listed:
+    """What the database holds: the candidates and every image's name."""
+
+    listing: PairListing
+    image_names: dict[int, str]
+    note: str = ""  # how a read-only open had to read the file
+
+
+def list_candidates(options: FilterOptions) -> Listed:
+    """Validate the database (writable unless a dry run) and list its candidate pairs."""
+    check_image_folder(options.images)
+    with ColmapDatabase.open(
+        options.database, writable=not options.dry_run, lock_timeout=options.lock_timeout
+    ) as db:
+        listing = db.list_pairs(options.min_inliers)
+        image_names = db.image_names()
+        note = db.note
+    check_image_names_inside(options.images, image_names)
+    return Listed(listing, image_names, note)
+
+
+@dataclass(frozen=True)
+class Scored:
+    scorer: str
+    scores: PairScores
+    note: str = ""
+    details: dict = field(default_factory=dict)
+
+
+def score(
+    options: FilterOptions, scorer: ScorerOrFactory, listed: Listed, *, complete: bool = True
+) -> Scored:
+    """p(match) for every candidate (or the reason it could not be scored); ``complete=False``
+    for a scorer that scores a slice (``--shard``, a torchrun rank)."""
+    if not isinstance(scorer, Scorer):
+        scorer = scorer()
+    scores = scorer.score(
+        ScoringInputs(
+            listed.listing.candidates, options.database, options.images, listed.image_names
+        )
+    )
+    if complete:
+        check_scores(listed.listing.candidates, scores.p_match, scores.unscored)
+    else:
+        check_scores([], scores.p_match, {})
+    return Scored(scorer.name, scores, getattr(scorer, "note", ""), getattr(scorer, "details", {}))
+
+
+@dataclass(frozen=True)
+class Decision:
+    removed: list[CandidatePair]
+    components_before: Components
+    components_after: Components
+    warnings: list[str]
+
+
+def decide(listed: Listed, p_match: dict[int, float], threshold: float) -> Decision:
     """A pair is removed iff p(match) < threshold; unscored pairs are kept untouched."""
+    candidates = listed.listing.candidates
+    removed = removed_pairs(candidates, p_match, threshold)
+    removed_ids = {p.pair_id for p in removed}
+    nodes = list(listed.image_names)
+    before = connected_components(nodes, [(c.image_id1, c.image_id2) for c in candidates])
+    after = connected_components(
+        nodes, [(c.image_id1, c.image_id2) for c in candidates if c.pair_id not in removed_ids]
+    )
+    warnings = [
+        f"filtering splits a connected component of {sum(pieces)} images into "
+        f"{' + '.join(map(str, pieces))}; the mapper will build separate models"
+        for _, pieces in splits(before, after)
+    ]
+    return Decision(removed, before, after, warnings)
+
+
+def removed_pairs(candidates: Sequence[CandidatePair], p_match: dict[int, float], threshold: float):
     return [c for c in candidates if c.pair_id in p_match and p_match[c.pair_id] < threshold]
+
+
+def write_outputs(
+    options: FilterOptions, listed: Listed, p_match: dict[int, float], decision: Decision
+) -> tuple[dict[str, str], list[str]]:
+    """Write --graph-png, --scores-out, --pairs-out (each atomically); returns what was
+    written and any warnings."""
+    from xdg_filter.outputs import write_atomic
+
+    candidates = listed.listing.candidates
+    removed = {p.pair_id for p in decision.removed}
+    written: dict[str, str] = {}
+    warnings: list[str] = []
+    if options.graph_png is not None:
+        import cv2
+
+        from xdg_filter.evaluate.plots import draw_match_graph
+
+        edges = {True: [], False: []}
+        for c in candidates:
+            edges[c.pair_id in removed].append((c.image_id1, c.image_id2))
+        image = draw_match_graph(
+            list(listed.image_names), edges[False], edges[True], None, names=listed.image_names
+        )
+        ok, encoded = cv2.imencode(Path(options.graph_png).suffix.lower(), image)
+        if not ok:
+            raise UsageError(f"--graph-png {options.graph_png}: cannot encode the picture")
+        write_atomic(options.graph_png, encoded.tobytes(), option="--graph-png")
+        written["graph_png"] = str(options.graph_png)
+    if options.scores_out is not None:
+        write_atomic(options.scores_out, format_scores(candidates, p_match), option="--scores-out")
+        written["scores"] = str(options.scores_out)
+    if options.pairs_out is not None:
+        kept_lines, removed_lines, spaced = [], [], []
+        for c in candidates:
+            check_tsv_safe(c.name1, c.name2)
+            spaced += [n for n in (c.name1, c.name2) if " " in n]
+            (removed_lines if c.pair_id in removed else kept_lines).append(f"{c.name1} {c.name2}")
+        if spaced:
+            warnings.append(
+                f"{len(set(spaced))} image name(s) contain a space (e.g. {spaced[0]!r}): hloc "
+                "and colmap matches_importer split pair lists on spaces"
+            )
+        for kind, lines in (("kept", kept_lines), ("removed", removed_lines)):
+            path = Path(f"{options.pairs_out}.{kind}.txt")
+            write_atomic(path, "".join(line + "\n" for line in lines), option="--pairs-out")
+            written[f"pairs_{kind}"] = str(path)
+    return written, warnings
+
+
+def edit_database(options: FilterOptions, scored: Scored, decision: Decision) -> EditResult | None:
+    """The atomic edit with its undo record; None on a dry run or when nothing goes."""
+    if options.dry_run or not decision.removed:
+        return None
+    with ColmapDatabase.open(
+        options.database, writable=True, lock_timeout=options.lock_timeout
+    ) as db:
+        return apply_edit(
+            db,
+            decision.removed,
+            scored.scores.p_match,
+            mode=options.remove_mode,
+            delete_matches=options.delete_matches,
+            run_info={
+                "scorer": scored.scorer,
+                "threshold": options.threshold,
+                "min_inliers": options.min_inliers,
+                **options.run_info,
+            },
+        )
+
+
+@dataclass(frozen=True)
+class Mapped:
+    mapping: MappingResult | None = None
+    unfiltered: MappingResult | None = None
+    error: str | None = None
+    warnings: tuple[str, ...] = ()
+    seconds: float = 0.0
+
+
+def map_models(
+    options: FilterOptions,
+    decision: Decision,
+    p_match: dict[int, float],
+    unfiltered_copy: Path | None,
+    images_total: int,
+    progress: Callable[[str], None],
+) -> Mapped:
+    """Map the filtered graph (and, with --compare, the unfiltered one).
+
+    A dry run maps a filtered copy, never the user's file. A mapper failure is returned, not
+    raised: the edit has committed by now, and the report must say how to undo it.
+    """
+    clock = time.perf_counter()
+    if options.dry_run:
+        filtered = unfiltered_copy.with_name("filtered.db")
+        copy_database(unfiltered_copy, filtered)
+        with ColmapDatabase.open(filtered, writable=True) as copy:
+            apply_edit(
+                copy,
+                decision.removed,
+                p_match,
+                mode=options.remove_mode,
+                delete_matches=options.delete_matches,
+            )
+    else:
+        filtered = options.database
+    tables_before = database_tables(filtered)
+    common = dict(
+        images_total=images_total,
+        mapper=options.mapper,
+        num_threads=options.num_threads,
+        seed=options.seed,
+        min_num_matches=options.min_inliers,
+        verbose=options.verbose,
+        progress=options.progress,
+        overwrite=options.overwrite,
+    )
+    mapping = unfiltered = error = None
+    try:
+        progress(f"mapping the filtered database ({options.mapper}) into {options.map_output}")
+        mapping = run_mapping(filtered, options.images, options.map_output, **common)
+        if options.compare:
+            progress("mapping the unfiltered database for --compare")
+            unfiltered = run_mapping(
+                unfiltered_copy, options.images, options.unfiltered_output, **common
+            )
+    except MappingError as err:
+        error = str(err)
+    warnings = []
+    added = sorted(database_tables(filtered) - tables_before)
+    if added and not options.dry_run:
+        warnings.append(
+            f"pycolmap added the COLMAP 4 table(s) {', '.join(added)} to {options.database} "
+            "while mapping it (it upgrades COLMAP 3.x databases); COLMAP 3.x still reads the "
+            "file, and --undo does not remove them"
+        )
+    return Mapped(mapping, unfiltered, error, tuple(warnings), time.perf_counter() - clock)
+
+
+# -- the run ---------------------------------------------------------------------------------
+
+
+def run(
+    options: FilterOptions,
+    scorer: ScorerOrFactory,
+    *,
+    progress: Callable[[str], None] = lambda message: None,
+) -> Report:
+    """Score the candidates of ``options.database`` and neutralise those below the threshold.
+
+    ``scorer`` may be a factory, so that an expensive model is only built once the database
+    and every output path have been checked. Raises :class:`~xdg_filter.errors.Interrupted`
+    on Ctrl-C with a message that says exactly whether the edit had committed.
+    """
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+    edit = None
+    try:
+        check_run_outputs(options)
+        listed = list_candidates(options)
+        timings["list"] = time.perf_counter() - clock
+
+        clock = time.perf_counter()
+        progress(f"scoring {len(listed.listing.candidates)} candidate pairs")
+        scored = score(options, scorer, listed)
+        timings["score"] = time.perf_counter() - clock
+
+        decision = decide(listed, scored.scores.p_match, options.threshold)
+        outputs, output_warnings = write_outputs(options, listed, scored.scores.p_match, decision)
+
+        with tempfile.TemporaryDirectory(prefix="xdg-filter-") as workdir:
+            unfiltered_copy = None
+            if options.then_map and (options.compare or options.dry_run):
+                unfiltered_copy = Path(workdir) / "unfiltered.db"
+                copy_database(options.database, unfiltered_copy)
+
+            clock = time.perf_counter()
+            edit = edit_database(options, scored, decision)
+            timings["edit"] = time.perf_counter() - clock
+
+            mapped = Mapped()
+            if options.then_map:
+                mapped = map_models(
+                    options,
+                    decision,
+                    scored.scores.p_match,
+                    unfiltered_copy,
+                    len(listed.image_names),
+                    progress,
+                )
+                timings["map"] = mapped.seconds
+    except EditInterrupted as err:
+        raise Interrupted(str(err)) from None
+    except KeyboardInterrupt:
+        raise Interrupted(interrupted_message(options, edit)) from None
+
+    warnings = [*decision.warnings, *output_warnings, *mapped.warnings]
+    if listed.note:
+        warnings.append(listed.note)
+    return Report(
+        database=options.database,
+        scorer=scored.scorer,
+        threshold=options.threshold,
+        min_inliers=options.min_inliers,
+        dry_run=options.dry_run,
+        remove_mode=options.remove_mode.value,
+        delete_matches=options.delete_matches,
+        listing=listed.listing,
+        p_match=scored.scores.p_match,
+        unscored=scored.scores.unscored,
+        removed=decision.removed,
+        image_names=listed.image_names,
+        components_before=decision.components_before,
+        components_after=decision.components_after,
+        edit=edit,
+        mapping=mapped.mapping,
+        mapping_unfiltered=mapped.unfiltered,
+        outputs=outputs,
+        warnings=warnings,
+        timings=timings,
+        scorer_note=scored.note,
+        scorer_details=scored.details,
+        mapping_error=mapped.error,
+    )
+
+
+def interrupted_message(options: FilterOptions, edit: EditResult | None) -> str:
+    if edit is not None:
+        return (
+            f"interrupted after the edit committed: {edit.pairs} pair(s) removed from "
+            f"{options.database} as run {edit.run_id}; undo with: "
+            f"{undo_command(options.database)}"
+        )
+    if options.dry_run:
+        return "interrupted: a dry run, nothing was changed"
+    return "interrupted before the edit: the database is unchanged"
+
+
+# -- checks shared by the steps --------------------------------------------------------------
 
 
 def check_image_folder(images: Path | None) -> None:
@@ -76,144 +452,17 @@ def check_image_folder(images: Path | None) -> None:
         raise ImageError(f"{images}: the image folder does not exist (--images)")
 
 
-def run(
-    options: FilterOptions,
-    scorer: Scorer | Callable[[], Scorer],
-    *,
-    progress: Callable[[str], None] = lambda message: None,
-) -> Report:
-    """Score the candidates of ``options.database`` and neutralise those below the threshold.
-
-    ``scorer`` may be a factory, so that an expensive model is only built once the database
-    has been validated.
-    """
-    timings: dict[str, float] = {}
-    clock = time.perf_counter()
-    check_image_folder(options.images)
-    if options.then_map:
-        prepare_output(options.map_output)
-    db = ColmapDatabase.open(
-        options.database, writable=not options.dry_run, lock_timeout=options.lock_timeout
-    )
-    try:
-        listing = db.list_pairs(options.min_inliers)
-        image_names = db.image_names()
-        timings["list"] = time.perf_counter() - clock
-
-        clock = time.perf_counter()
-        if not isinstance(scorer, Scorer):
-            scorer = scorer()
-        progress(f"scoring {len(listing.candidates)} candidate pairs with {scorer.name}")
-        scores = scorer.score(
-            ScoringInputs(listing.candidates, options.database, options.images, image_names)
-        )
-        check_scores(listing.candidates, scores.p_match, scores.unscored)
-        timings["score"] = time.perf_counter() - clock
-
-        removed = decide(listing.candidates, scores.p_match, options.threshold)
-        removed_ids = {p.pair_id for p in removed}
-        edges = [(c.image_id1, c.image_id2) for c in listing.candidates]
-        kept_edges = [
-            (c.image_id1, c.image_id2) for c in listing.candidates if c.pair_id not in removed_ids
-        ]
-        before = connected_components(list(image_names), edges)
-        after = connected_components(list(image_names), kept_edges)
-        report = Report(
-            database=options.database,
-            scorer=scorer.name,
-            threshold=options.threshold,
-            min_inliers=options.min_inliers,
-            dry_run=options.dry_run,
-            remove_mode=options.remove_mode.value,
-            delete_matches=options.delete_matches,
-            listing=listing,
-            p_match=scores.p_match,
-            unscored=scores.unscored,
-            removed=removed,
-            image_names=image_names,
-            components_before=before,
-            components_after=after,
-            timings=timings,
-            scorer_note=getattr(scorer, "note", ""),
-            scorer_details=getattr(scorer, "details", {}),
-        )
-        for _, pieces in splits(before, after):
-            report.warnings.append(
-                f"filtering splits a connected component of {sum(pieces)} images into "
-                f"{' + '.join(map(str, pieces))}; the mapper will build separate models"
+def check_image_names_inside(images: Path | None, image_names: dict[int, str]) -> None:
+    """An image name is a path relative to --images; one that leaves it is refused."""
+    if images is None:
+        return
+    for name in image_names.values():
+        parts = Path(name).parts
+        if Path(name).is_absolute() or ".." in parts:
+            raise ImageError(
+                f"image name {name!r} points outside the image folder {images}; COLMAP "
+                "names are relative to --image_path. Refusing to read it"
             )
-        write_outputs(options, report)
-
-        unfiltered_copy = None
-        workdir = tempfile.TemporaryDirectory(prefix="xdg-filter-")
-        if options.then_map and (options.compare or options.dry_run):
-            unfiltered_copy = Path(workdir.name) / "unfiltered.db"
-            copy_database(options.database, unfiltered_copy)
-
-        clock = time.perf_counter()
-        if not options.dry_run:
-            report.edit = apply_edit(
-                db,
-                removed,
-                scores.p_match,
-                mode=options.remove_mode,
-                delete_matches=options.delete_matches,
-                run_info={
-                    "scorer": scorer.name,
-                    "threshold": options.threshold,
-                    "min_inliers": options.min_inliers,
-                    **options.run_info,
-                },
-            )
-        timings["edit"] = time.perf_counter() - clock
-    finally:
-        db.close()
-
-    with workdir:
-        if options.then_map:
-            try:
-                map_database(options, report, unfiltered_copy, progress)
-            except MappingError as err:
-                # The edit has committed: report it (and how to undo it) along with the failure.
-                report.mapping_error = str(err)
-    return report
-
-
-def map_database(options, report: Report, unfiltered_copy: Path | None, progress) -> None:
-    """Map the filtered graph (and, with --compare, the unfiltered one) into the report."""
-    clock = time.perf_counter()
-    if options.dry_run:
-        # Map what the edit would give, on a copy: a dry run never writes the user's file.
-        filtered = unfiltered_copy.with_name("filtered.db")
-        copy_database(unfiltered_copy, filtered)
-        with ColmapDatabase.open(filtered, writable=True) as copy:
-            apply_edit(
-                copy,
-                report.removed,
-                report.p_match,
-                mode=options.remove_mode,
-                delete_matches=options.delete_matches,
-            )
-    else:
-        filtered = options.database
-    output = options.map_output
-    common = dict(
-        images_total=len(report.image_names),
-        mapper=options.mapper,
-        num_threads=options.num_threads,
-        seed=options.seed,
-        min_num_matches=options.min_inliers,
-        verbose=options.verbose,
-        progress=options.progress,
-    )
-    progress(f"mapping the filtered database ({options.mapper}) into {output}")
-    report.mapping = run_mapping(filtered, options.images, output, **common)
-    if options.compare:
-        progress("mapping the unfiltered database for --compare")
-        report.mapping_unfiltered = run_mapping(
-            unfiltered_copy, options.images, output.with_name(output.name + "-unfiltered"), **common
-        )
-    report.timings["map"] = time.perf_counter() - clock
 
 
 def check_scores(candidates, p_match: dict[int, float], unscored: dict[int, str]) -> None:
@@ -227,72 +476,30 @@ def check_scores(candidates, p_match: dict[int, float], unscored: dict[int, str]
         raise ScoresError(f"the scorer returned p(match) outside [0, 1] for pair_id {bad[:5]}")
 
 
-def write_outputs(options: FilterOptions, report: Report) -> None:
-    if options.graph_png is not None:
-        from xdg_filter.evaluate.plots import draw_match_graph
-
-        removed = {p.pair_id for p in report.removed}
-        edges = {True: [], False: []}
-        for c in report.listing.candidates:
-            edges[c.pair_id in removed].append((c.image_id1, c.image_id2))
-        draw_match_graph(
-            list(report.image_names),
-            edges[False],
-            edges[True],
-            options.graph_png,
-            names=report.image_names,
-        )
-        report.outputs["graph_png"] = str(options.graph_png)
-    if options.scores_out is not None:
-        write_scores(options.scores_out, report.listing.candidates, report.p_match)
-        report.outputs["scores"] = str(options.scores_out)
-    if options.pairs_out is not None:
-        removed = {p.pair_id for p in report.removed}
-        kept_path = Path(f"{options.pairs_out}.kept.txt")
-        removed_path = Path(f"{options.pairs_out}.removed.txt")
-        kept_lines, removed_lines, spaced = [], [], []
-        for c in report.listing.candidates:
-            check_tsv_safe(c.name1, c.name2)
-            spaced += [n for n in (c.name1, c.name2) if " " in n]
-            (removed_lines if c.pair_id in removed else kept_lines).append(f"{c.name1} {c.name2}")
-        if spaced:
-            report.warnings.append(
-                f"{len(set(spaced))} image name(s) contain a space (e.g. {spaced[0]!r}): hloc "
-                "and colmap matches_importer split pair lists on spaces"
-            )
-        kept_path.write_text("".join(line + "\n" for line in kept_lines), encoding="utf-8")
-        removed_path.write_text("".join(line + "\n" for line in removed_lines), encoding="utf-8")
-        report.outputs["pairs_kept"] = str(kept_path)
-        report.outputs["pairs_removed"] = str(removed_path)
+# -- the read-only runs: sweep, shard, torchrun ranks ----------------------------------------
 
 
-def score_read_only(options: FilterOptions, scorer: Scorer | Callable[[], Scorer]):
+def score_read_only(options: FilterOptions, scorer: ScorerOrFactory):
     """List and score the candidates without opening the database for writing.
 
-    Returns (scorer, listing, image_names, scores). For --sweep, --shard and the torchrun
-    ranks other than 0, which never edit.
+    Returns (scorer name, listing, image_names, scores). For --sweep, --shard and the
+    torchrun ranks other than 0, which never edit.
     """
-    check_image_folder(options.images)
-    with ColmapDatabase.open(options.database, writable=False) as db:
-        listing = db.list_pairs(options.min_inliers)
-        image_names = db.image_names()
-    if not isinstance(scorer, Scorer):
-        scorer = scorer()
-    scores = scorer.score(
-        ScoringInputs(listing.candidates, options.database, options.images, image_names)
-    )
-    return scorer, listing, image_names, scores
+    read_only = FilterOptions(**{**options.__dict__, "dry_run": True})
+    listed = list_candidates(read_only)
+    scored = score(read_only, scorer, listed, complete=False)
+    return scored.scorer, listed.listing, listed.image_names, scored.scores
 
 
-def sweep(options: FilterOptions, scorer: Scorer | Callable[[], Scorer], taus=None):
+def sweep(options: FilterOptions, scorer: ScorerOrFactory, taus=None):
     """For tau over a grid: how many pairs would go, and the components left. No edit."""
     from xdg_filter.evaluate.sweep import DEFAULT_TAUS, sweep_thresholds
 
-    scorer, listing, image_names, scores = score_read_only(options, scorer)
+    name, listing, image_names, scores = score_read_only(options, scorer)
     check_scores(listing.candidates, scores.p_match, scores.unscored)
     scored = [c for c in listing.candidates if c.pair_id in scores.p_match]
     unscored = [c for c in listing.candidates if c.pair_id not in scores.p_match]
-    return scorer.name, sweep_thresholds(
+    return name, sweep_thresholds(
         list(image_names),
         [(c.image_id1, c.image_id2) for c in scored],
         [scores.p_match[c.pair_id] for c in scored],
@@ -308,7 +515,12 @@ def score_shard(options: FilterOptions, scorer: Scorer, shard, scores_out: Path)
     merged shards detects a missing, doubled or stale slice.
     """
     from xdg_filter.distributed import ShardScorer
+    from xdg_filter.outputs import write_atomic
 
+    check_outputs(
+        [Output("--scores-out", Path(scores_out))],
+        protected_files(options.database, None, options.reads),
+    )
     shard_scorer = ShardScorer(scorer, shard)
     _, listing, _, scores = score_read_only(options, shard_scorer)
     if scores.unscored:
@@ -316,24 +528,38 @@ def score_shard(options: FilterOptions, scorer: Scorer, shard, scores_out: Path)
             f"{len(scores.unscored)} pair(s) of this shard could not be scored "
             f"({next(iter(scores.unscored.values()))}); a shard file must be complete"
         )
-    return write_scores(
-        scores_out, listing.candidates, scores.p_match, comment=shard.header(listing.candidates)
+    text = format_scores(
+        listing.candidates, scores.p_match, comment=shard.header(listing.candidates)
     )
+    write_atomic(scores_out, text, option="--scores-out")
+    return sum(1 for c in listing.candidates if c.pair_id in scores.p_match)
 
 
-def undo(database: Path, *, force: bool = False, lock_timeout: float = 5.0):
-    """Restore the pairs of the latest run on ``database``."""
-    with ColmapDatabase.open(database, writable=True, lock_timeout=lock_timeout) as db:
-        return undo_latest(db, force=force)
+def undo(
+    database: Path,
+    *,
+    force: bool = False,
+    dry_run: bool = False,
+    lock_timeout: float = DEFAULT_LOCK_TIMEOUT,
+):
+    """Restore the pairs of the latest run on ``database`` (``dry_run``: only say which)."""
+    with ColmapDatabase.open(database, writable=not dry_run, lock_timeout=lock_timeout) as db:
+        try:
+            return undo_latest(db, force=force)
+        except EditInterrupted as err:
+            raise Interrupted(str(err)) from None
 
 
 __all__ = [
+    "DEFAULT_LOCK_TIMEOUT",
+    "DEFAULT_MIN_INLIERS",
+    "DEFAULT_THRESHOLD",
     "FilterOptions",
-    "run",
-    "sweep",
-    "score_shard",
-    "score_read_only",
-    "undo",
-    "decide",
     "MappingResult",
+    "decide",
+    "run",
+    "score_read_only",
+    "score_shard",
+    "sweep",
+    "undo",
 ]

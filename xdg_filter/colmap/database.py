@@ -10,8 +10,12 @@ not see each other's locks inside one process (writes were silently lost; notes 
 
 from __future__ import annotations
 
+import contextlib
 import os
+import shutil
 import sqlite3
+import stat
+import tempfile
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +23,15 @@ from typing import NamedTuple
 
 import numpy as np
 
-from xdg_filter.errors import DatabaseError, ExitCode
+from xdg_filter.errors import (
+    DatabaseChanged,
+    DatabaseError,
+    DatabaseLocked,
+    DatabaseMissing,
+    DatabaseReadOnly,
+    NotColmap,
+    NotSqlite,
+)
 
 SQLITE_MAGIC = b"SQLite format 3\x00"
 
@@ -39,6 +51,15 @@ REQUIRED_COLUMNS = {
 # verification (rows=0, data NULL). The matchers skip a pair that has both a matches row and a
 # two_view_geometries row, so such a tombstone survives a re-run matcher (notes §1.5).
 CONFIG_DEGENERATE = 1
+
+
+# SQLite's side files: while a connection is open in WAL mode, and a rollback journal.
+SQLITE_SIDE_SUFFIXES = ("-wal", "-shm", "-journal")
+
+
+def side_files(path: Path) -> list[Path]:
+    """``path`` and the files SQLite keeps beside it (present or not)."""
+    return [path, *(path.with_name(path.name + suffix) for suffix in SQLITE_SIDE_SUFFIXES)]
 
 
 def pair_id_to_image_pair(pair_id: int) -> tuple[int, int]:
@@ -85,61 +106,116 @@ class ColmapDatabase:
     byte-identical), ``writable=True`` checks first that an edit can take the write lock.
     """
 
-    def __init__(self, path: Path, connection: sqlite3.Connection, writable: bool):
+    def __init__(self, path: Path, reader: Reader, writable: bool):
         self.path = path
-        self.connection = connection
+        self.connection = reader.connection
+        self.reader = reader
         self.writable = writable
-        self.columns = {
-            table: table_columns(connection, table) for table in ("matches", "two_view_geometries")
-        }
+        with self.reading():
+            self.columns = {
+                table: table_columns(self.connection, table)
+                for table in ("matches", "two_view_geometries")
+            }
 
     @classmethod
     def open(cls, path: str | os.PathLike, *, writable: bool, lock_timeout: float = 5.0):
+        """Validate and open ``path``; a read-only open changes nothing on disk.
+
+        Raises a :class:`DatabaseError` subclass (each with its exit code) for a missing,
+        special, non-SQLite, corrupt, foreign, locked or read-only file.
+        """
         path = Path(path)
         check_is_sqlite_file(path)
         if writable:
             check_can_write(path)
-        connection = connect(path, writable=writable, lock_timeout=lock_timeout)
+            reader = Reader(connect(path, writable=True, lock_timeout=lock_timeout))
+        else:
+            reader = open_read_only(path, lock_timeout)
         try:
-            check_schema(connection, path)
+            check_schema(reader.connection, path, writable=writable)
             if writable:
-                check_not_locked(connection, path)
+                check_not_locked(reader.connection, path)
+            return cls(path, reader, writable)
         except BaseException:
-            connection.close()
+            reader.close()
             raise
-        return cls(path, connection, writable)
 
     def close(self) -> None:
-        self.connection.close()
+        self.reader.close()
+
+    def check_unchanged(self) -> None:
+        """Raise :class:`DatabaseChanged` if the file changed under a snapshot read."""
+        self.reader.check_unchanged(self.path)
 
     def __enter__(self) -> ColmapDatabase:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        try:
+            if exc_type is None:
+                self.check_unchanged()
+        finally:
+            self.close()
+
+    @property
+    def note(self) -> str:
+        """How a read-only open had to read the file, when that is worth telling the user."""
+        return self.reader.note
+
+    @contextlib.contextmanager
+    def reading(self):
+        """Turn SQLite's errors on a corrupt file into a :class:`DatabaseError` naming it."""
+        try:
+            yield
+        except sqlite3.DatabaseError as err:
+            raise classify_sqlite_error(err, self.path) from err
 
     def image_names(self) -> dict[int, str]:
-        """image_id -> name, for every image in the database."""
-        return dict(self.connection.execute("SELECT image_id, name FROM images"))
+        """image_id -> name, for every image in the database.
+
+        Names must be non-empty text without NUL, tab or newline, and unique: scores are
+        keyed by name, so an ambiguous or unprintable name is refused here, not later.
+        """
+        with self.reading():
+            rows = self.connection.execute("SELECT image_id, name FROM images").fetchall()
+        return check_image_names(rows, self.path)
 
     def list_pairs(self, min_inliers: int = 15) -> PairListing:
         """Candidates (``rows >= min_inliers`` in two_view_geometries), sorted by pair_id."""
         names = self.image_names()
         conn = self.connection
-        rows = conn.execute(
-            "SELECT t.pair_id, t.rows, t.config, coalesce(m.rows, 0) "
-            "FROM two_view_geometries AS t LEFT JOIN matches AS m ON m.pair_id = t.pair_id "
-            "WHERE t.rows >= ? ORDER BY t.pair_id",
-            (min_inliers,),
-        ).fetchall()
+        with self.reading():
+            rows = conn.execute(
+                "SELECT t.pair_id, t.rows, t.config, coalesce(m.rows, 0) "
+                "FROM two_view_geometries AS t LEFT JOIN matches AS m ON m.pair_id = t.pair_id "
+                "WHERE t.rows >= ? ORDER BY t.pair_id",
+                (min_inliers,),
+            ).fetchall()
+            (below,) = conn.execute(
+                "SELECT count(*) FROM two_view_geometries WHERE rows > 0 AND rows < ?",
+                (min_inliers,),
+            ).fetchone()
+            (unverified,) = conn.execute(
+                "SELECT count(*) FROM two_view_geometries WHERE rows <= 0"
+            ).fetchone()
+            (matched_only,) = conn.execute(
+                "SELECT count(*) FROM matches WHERE pair_id NOT IN "
+                "(SELECT pair_id FROM two_view_geometries)"
+            ).fetchone()
         candidates = []
         for pair_id, num_inliers, config, num_matches in rows:
+            if not all(type(v) is int for v in (pair_id, num_inliers, config, num_matches)):
+                raise NotColmap(
+                    f"{self.path}: two_view_geometries row {pair_id!r} holds non-integer "
+                    f"pair_id / rows / config ({num_inliers!r}, {config!r}); the database is "
+                    "corrupt"
+                )
             image_id1, image_id2 = divmod(pair_id, MAX_IMAGE_ID)
             try:
                 name1, name2 = names[image_id1], names[image_id2]
             except KeyError:
                 missing = [i for i in (image_id1, image_id2) if i not in names]
-                raise DatabaseError(
+                raise NotColmap(
                     f"{self.path}: two_view_geometries pair_id {pair_id} names image id(s) "
                     f"{missing} that are not in the images table; the database is inconsistent"
                 ) from None
@@ -148,16 +224,6 @@ class ColmapDatabase:
                     pair_id, image_id1, image_id2, name1, name2, num_matches, num_inliers, config
                 )
             )
-        (below,) = conn.execute(
-            "SELECT count(*) FROM two_view_geometries WHERE rows > 0 AND rows < ?", (min_inliers,)
-        ).fetchone()
-        (unverified,) = conn.execute(
-            "SELECT count(*) FROM two_view_geometries WHERE rows <= 0"
-        ).fetchone()
-        (matched_only,) = conn.execute(
-            "SELECT count(*) FROM matches WHERE pair_id NOT IN "
-            "(SELECT pair_id FROM two_view_geometries)"
-        ).fetchone()
         return PairListing(candidates, below, unverified, matched_only)
 
     def iter_two_view_geometries(
@@ -178,35 +244,45 @@ class ColmapDatabase:
             ids = sorted(set(pair_ids))
             chunks = (ids[k : k + batch] for k in range(0, len(ids), batch))
         for chunk in chunks:
-            if chunk is None:
-                cursor = self.connection.execute(query + " WHERE rows > 0 ORDER BY pair_id")
-            else:
-                marks = ",".join("?" * len(chunk))
-                cursor = self.connection.execute(
-                    query + f" WHERE pair_id IN ({marks}) ORDER BY pair_id", chunk
-                )
-            while rows := cursor.fetchmany(batch):
+            with self.reading():
+                if chunk is None:
+                    cursor = self.connection.execute(query + " WHERE rows > 0 ORDER BY pair_id")
+                else:
+                    marks = ",".join("?" * len(chunk))
+                    cursor = self.connection.execute(
+                        query + f" WHERE pair_id IN ({marks}) ORDER BY pair_id", chunk
+                    )
+            while rows := self.fetch(cursor, batch):
                 for pair_id, n, cols, data, config, F, E, H, qvec, tvec in rows:  # noqa: N806
+                    where = f"{self.path}: two_view_geometries pair_id {pair_id}"
                     yield TwoViewGeometryRow(
                         pair_id=pair_id,
-                        inlier_matches=blob_array(data, np.uint32, (n, cols)),
+                        inlier_matches=blob_array(data, np.uint32, (n, cols), where),
                         config=config,
-                        F=blob_array(F, np.float64, (3, 3)),
-                        E=blob_array(E, np.float64, (3, 3)),
-                        H=blob_array(H, np.float64, (3, 3)),
-                        qvec=blob_array(qvec, np.float64, (4,)),
-                        tvec=blob_array(tvec, np.float64, (3,)),
+                        F=blob_array(F, np.float64, (3, 3), where),
+                        E=blob_array(E, np.float64, (3, 3), where),
+                        H=blob_array(H, np.float64, (3, 3), where),
+                        qvec=blob_array(qvec, np.float64, (4,), where),
+                        tvec=blob_array(tvec, np.float64, (3,), where),
                     )
+
+    def fetch(self, cursor: sqlite3.Cursor, batch: int) -> list:
+        with self.reading():
+            return cursor.fetchmany(batch)
 
     def read_keypoints(self, image_ids: Iterable[int] | None = None) -> dict[int, np.ndarray]:
         """image_id -> (N, 2) float32 keypoint positions (x, y) in pixels."""
         query = "SELECT image_id, rows, cols, data FROM keypoints"
-        rows = self.connection.execute(query).fetchall()
+        with self.reading():
+            rows = self.connection.execute(query).fetchall()
         wanted = None if image_ids is None else set(image_ids)
         keypoints = {}
         for image_id, n, cols, data in rows:
             if wanted is None or image_id in wanted:
-                array = blob_array(data, np.float32, (n, cols))
+                where = f"{self.path}: keypoints of image {image_id}"
+                array = blob_array(data, np.float32, (n, cols), where)
+                if array is not None and array.shape[1] < 2:
+                    raise NotColmap(f"{where}: {array.shape[1]} column(s), expected x and y")
                 keypoints[image_id] = (
                     np.zeros((0, 2), np.float32) if array is None else array[:, :2].copy()
                 )
@@ -214,16 +290,23 @@ class ColmapDatabase:
 
     def read_cameras(self) -> dict[int, CameraRow]:
         """camera_id -> model id, width, height, params (float64)."""
-        return {
-            camera_id: CameraRow(model, width, height, np.frombuffer(params, np.float64).copy())
-            for camera_id, model, width, height, params in self.connection.execute(
+        with self.reading():
+            rows = self.connection.execute(
                 "SELECT camera_id, model, width, height, params FROM cameras"
+            ).fetchall()
+        cameras = {}
+        for camera_id, model, width, height, params in rows:
+            if not isinstance(params, bytes) or len(params) % 8:
+                raise NotColmap(f"{self.path}: camera {camera_id}: corrupt params blob")
+            cameras[camera_id] = CameraRow(
+                model, width, height, np.frombuffer(params, np.float64).copy()
             )
-        }
+        return cameras
 
     def image_cameras(self) -> dict[int, int]:
         """image_id -> camera_id."""
-        return dict(self.connection.execute("SELECT image_id, camera_id FROM images"))
+        with self.reading():
+            return dict(self.connection.execute("SELECT image_id, camera_id FROM images"))
 
 
 class TwoViewGeometryRow(NamedTuple):
@@ -246,11 +329,48 @@ class CameraRow(NamedTuple):
     params: np.ndarray
 
 
-def blob_array(blob: bytes | None, dtype, shape: tuple[int, ...]) -> np.ndarray | None:
-    """A COLMAP blob as a numpy array (row-major), or None for NULL / empty."""
-    if blob is None or len(blob) == 0:
+def blob_array(
+    blob: bytes | None, dtype, shape: tuple[int, ...], where: str = "blob"
+) -> np.ndarray | None:
+    """A COLMAP blob as a numpy array (row-major), or None for NULL / empty.
+
+    A blob whose size does not fit its rows x cols (a corrupt or hand-edited row) is a
+    :class:`NotColmap` error naming ``where``, never a numpy traceback.
+    """
+    if blob is None or (isinstance(blob, bytes) and len(blob) == 0):
         return None
+    expected = int(np.prod(shape)) * np.dtype(dtype).itemsize if shape else 0
+    if (
+        not isinstance(blob, bytes)
+        or not all(type(n) is int and n >= 0 for n in shape)
+        or len(blob) != expected
+    ):
+        size = len(blob) if isinstance(blob, bytes) else type(blob).__name__
+        raise NotColmap(
+            f"{where}: corrupt blob ({size} bytes where shape {shape} of {np.dtype(dtype)} "
+            f"needs {expected})"
+        )
     return np.frombuffer(blob, dtype=dtype).reshape(shape)
+
+
+def check_image_names(rows: list[tuple], path: Path) -> dict[int, str]:
+    names: dict[int, str] = {}
+    seen: dict[str, int] = {}
+    for image_id, name in rows:
+        if type(image_id) is not int:
+            raise NotColmap(f"{path}: images has a non-integer image_id {image_id!r}")
+        if not isinstance(name, str) or not name or any(c in name for c in "\0\t\n\r"):
+            raise NotColmap(
+                f"{path}: image {image_id} has the name {name!r}; image names must be "
+                "non-empty text without NUL, tab or newline (scores are keyed by name)"
+            )
+        if name in seen:
+            raise NotColmap(
+                f"{path}: images {seen[name]} and {image_id} share the name {name!r}; names "
+                "must be unique (COLMAP's own schema requires it)"
+            )
+        names[image_id], seen[name] = name, image_id
+    return names
 
 
 def table_columns(connection: sqlite3.Connection, table: str) -> list[str]:
@@ -258,26 +378,29 @@ def table_columns(connection: sqlite3.Connection, table: str) -> list[str]:
 
 
 def check_is_sqlite_file(path: Path) -> None:
-    if not path.exists():
-        raise DatabaseError(f"{path}: no such file", ExitCode.DATABASE_MISSING)
-    if path.is_dir():
-        raise DatabaseError(
-            f"{path}: is a folder, not a COLMAP database file (pass the database.db inside it)",
-            ExitCode.NOT_SQLITE,
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        raise DatabaseMissing(f"{path}: no such file") from None
+    except OSError as err:
+        raise NotSqlite(f"{path}: cannot read the file ({err.strerror})") from None
+    if stat.S_ISDIR(mode):
+        raise NotSqlite(
+            f"{path}: is a folder, not a COLMAP database file (pass the database.db inside it)"
         )
+    if not stat.S_ISREG(mode):
+        # A FIFO would block the open, a device would be read forever.
+        raise NotSqlite(f"{path}: not a regular file (a pipe, device or socket)")
     try:
         with open(path, "rb") as handle:
             header = handle.read(len(SQLITE_MAGIC))
-    except PermissionError as err:
-        raise DatabaseError(
-            f"{path}: cannot read the file ({err.strerror})", ExitCode.NOT_SQLITE
-        ) from None
+    except OSError as err:
+        raise NotSqlite(f"{path}: cannot read the file ({err.strerror})") from None
     if header != SQLITE_MAGIC:
         what = "an empty file" if not header else "not an SQLite file"
-        raise DatabaseError(
+        raise NotSqlite(
             f"{path}: {what}, so not a COLMAP database (expected a database.db written by "
-            "colmap feature_extractor / pycolmap)",
-            ExitCode.NOT_SQLITE,
+            "colmap feature_extractor / pycolmap)"
         )
 
 
@@ -294,29 +417,24 @@ def check_can_write(path: Path) -> None:
     # SQLite in WAL mode also creates database.db-wal / -shm beside the file, and the undo log
     # goes there too, so the folder must be writable as well as the file.
     if is_read_only(path):
-        raise DatabaseError(
+        raise DatabaseReadOnly(
             f"{path}: the file is read-only; make it writable or use --dry-run to score and "
-            "report without editing",
-            ExitCode.DATABASE_READ_ONLY,
+            "report without editing"
         )
     if not os.access(path.parent if str(path.parent) else Path("."), os.W_OK | os.X_OK):
-        raise DatabaseError(
+        raise DatabaseReadOnly(
             f"{path.parent}: the folder is read-only, so neither SQLite's journal nor the undo "
             "log can be written beside the database; use --dry-run, or copy the database to a "
-            "writable place",
-            ExitCode.DATABASE_READ_ONLY,
+            "writable place"
         )
 
 
-def connect(path: Path, *, writable: bool, lock_timeout: float) -> sqlite3.Connection:
+def connect(
+    path: Path, *, writable: bool, lock_timeout: float, immutable: bool = False
+) -> sqlite3.Connection:
     uri = path.resolve().as_uri()
     if not writable:
-        # Read-only must leave no trace: in WAL mode even a read-only connection creates
-        # database.db-wal and -shm and cannot remove them. With no -wal file present, no
-        # process has the database open, so it is safe to read it as immutable (no locks,
-        # no side files). Otherwise another process is writing: read through its WAL.
-        wal = path.with_name(path.name + "-wal")
-        uri += "?mode=ro" if wal.exists() else "?mode=ro&immutable=1"
+        uri += "?mode=ro&immutable=1" if immutable else "?mode=ro"
     try:
         connection = sqlite3.connect(uri, uri=True, timeout=lock_timeout, isolation_level=None)
         connection.execute("SELECT count(*) FROM sqlite_master").fetchone()
@@ -329,46 +447,153 @@ def connect(path: Path, *, writable: bool, lock_timeout: float) -> sqlite3.Conne
     return connection
 
 
+class FileStamp(NamedTuple):
+    """What changes when anything writes the main database file."""
+
+    device: int
+    inode: int
+    size: int
+    mtime_ns: int
+
+    @classmethod
+    def of(cls, path: Path) -> FileStamp:
+        st = path.stat()
+        return cls(st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+@dataclass
+class Reader:
+    """An open connection and how it reads: directly, as a checked snapshot, or from a copy."""
+
+    connection: sqlite3.Connection
+    stamp: FileStamp | None = None  # immutable reads: the file must still be this at the end
+    copy: tempfile.TemporaryDirectory | None = None  # a rolled-back copy (hot journal)
+    note: str = ""
+
+    def check_unchanged(self, path: Path) -> None:
+        if self.stamp is not None and FileStamp.of(path) != self.stamp:
+            raise DatabaseChanged(
+                f"{path}: another process wrote to the database while this run read it; the "
+                "results would not be trustworthy, so nothing is reported. Run again when it "
+                "is done"
+            )
+
+    def close(self) -> None:
+        self.connection.close()
+        if self.copy is not None:
+            self.copy.cleanup()
+
+
+def journal_mode_is_wal(path: Path) -> bool:
+    """The file format bytes of the header (offset 18-19) are 2 for WAL, 1 for rollback."""
+    with open(path, "rb") as handle:
+        header = handle.read(20)
+    return len(header) == 20 and header[18] == 2
+
+
+def open_read_only(path: Path, lock_timeout: float) -> Reader:
+    """Open for reading without writing anything beside the file, and without reading a
+    torn or half-rolled-back state.
+
+    - Rollback-journal files (``journal_mode=DELETE``): ``mode=ro``, with SQLite's own shared
+      locks; it creates no side file. A hot journal (a writer killed mid-transaction) needs a
+      rollback that a read-only connection cannot do, so the file and its journal are copied
+      to a temporary folder and the copy is rolled back and read.
+    - WAL files (COLMAP's mode) with a ``-wal`` beside them: another process has it open;
+      ``mode=ro`` reads through its WAL (the side files exist already).
+    - WAL files without ``-wal``: even a read-only connection would create ``-wal``/``-shm``,
+      so the file is read as ``immutable`` (no locks, no side files) and its stamp (inode,
+      size, mtime) is checked when the read ends: a writer that appears meanwhile writes to a
+      new ``-wal`` and can only change the main file by a checkpoint, which the stamp sees.
+    """
+    wal = path.with_name(path.name + "-wal")
+    journal = path.with_name(path.name + "-journal")
+    if journal_mode_is_wal(path) and not wal.exists() and not journal.exists():
+        stamp = FileStamp.of(path)
+        return Reader(
+            connect(path, writable=False, lock_timeout=lock_timeout, immutable=True), stamp
+        )
+    try:
+        return Reader(connect(path, writable=False, lock_timeout=lock_timeout))
+    except DatabaseReadOnly:
+        if not journal.exists():
+            raise
+    # A hot journal: roll back a private copy, exactly as the next writer would.
+    folder = tempfile.TemporaryDirectory(prefix="xdg-filter-rollback-")
+    copy = Path(folder.name) / path.name
+    try:
+        shutil.copyfile(path, copy)
+        shutil.copyfile(journal, copy.with_name(copy.name + "-journal"))
+        connection = connect(copy, writable=True, lock_timeout=lock_timeout)
+        connection.execute("SELECT count(*) FROM sqlite_master").fetchone()
+    except BaseException:
+        folder.cleanup()
+        raise
+    note = (
+        f"{journal.name} is a hot journal (a writer was interrupted mid-transaction): this "
+        "read-only run read a rolled-back copy, which is what the next writer will see"
+    )
+    return Reader(connection, copy=folder, note=note)
+
+
 def classify_sqlite_error(err: sqlite3.Error, path: Path) -> DatabaseError:
     text = str(err)
     if "locked" in text or "busy" in text:
-        return DatabaseError(
+        return DatabaseLocked(
             f"{path}: the database is locked by another process (a running COLMAP matcher or "
-            "mapper?); wait for it to finish and try again",
-            ExitCode.DATABASE_LOCKED,
+            "mapper?); wait for it to finish and try again"
         )
     if "readonly" in text or "read-only" in text:
-        return DatabaseError(
-            f"{path}: cannot write to the database ({text}); use --dry-run to only score",
-            ExitCode.DATABASE_READ_ONLY,
+        return DatabaseReadOnly(
+            f"{path}: cannot write to the database ({text}); use --dry-run to only score"
         )
-    if "not a database" in text or "malformed" in text:
-        return DatabaseError(f"{path}: not a valid SQLite database ({text})", ExitCode.NOT_SQLITE)
-    return DatabaseError(f"{path}: SQLite error: {text}", ExitCode.NOT_COLMAP)
+    if "not a database" in text or "malformed" in text or "corrupt" in text:
+        return NotSqlite(
+            f"{path}: not a valid SQLite database ({text}); restore it from a backup, or "
+            "try `sqlite3 DATABASE .recover`"
+        )
+    if "disk I/O" in text or "unable to open" in text:
+        return NotSqlite(f"{path}: cannot read the database ({text})")
+    return NotColmap(f"{path}: SQLite error: {text}")
 
 
-def check_schema(connection: sqlite3.Connection, path: Path) -> None:
+def check_schema(connection: sqlite3.Connection, path: Path, *, writable: bool = False) -> None:
+    """The COLMAP tables as tables (not views), with the columns we read; to edit, no triggers
+    on the tables the edit and undo write (a trigger would change rows the undo log never
+    saw)."""
     try:
-        tables = {row[0] for row in connection.execute("SELECT name FROM sqlite_master")}
+        objects = connection.execute("SELECT type, name, tbl_name FROM sqlite_master").fetchall()
+        problems = []
+        tables = {name for kind, name, _ in objects if kind == "table"}
+        views = {name for kind, name, _ in objects if kind == "view"}
+        missing_tables = sorted(set(REQUIRED_COLUMNS) - tables)
+        if missing_tables:
+            shown = [f"{t} (a view)" if t in views else t for t in missing_tables]
+            raise NotColmap(
+                f"{path}: an SQLite file but not a COLMAP database: missing table(s) "
+                f"{', '.join(shown)}"
+            )
+        for table, required in REQUIRED_COLUMNS.items():
+            missing = required - set(table_columns(connection, table))
+            if missing:
+                problems.append(f"{table} lacks {', '.join(sorted(missing))}")
     except sqlite3.DatabaseError as err:
         raise classify_sqlite_error(err, path) from err
-    missing_tables = sorted(set(REQUIRED_COLUMNS) - tables)
-    if missing_tables:
-        raise DatabaseError(
-            f"{path}: an SQLite file but not a COLMAP database: missing table(s) "
-            f"{', '.join(missing_tables)}",
-            ExitCode.NOT_COLMAP,
-        )
-    problems = []
-    for table, required in REQUIRED_COLUMNS.items():
-        missing = required - set(table_columns(connection, table))
-        if missing:
-            problems.append(f"{table} lacks {', '.join(sorted(missing))}")
     if problems:
-        raise DatabaseError(
+        raise NotColmap(
             f"{path}: unexpected COLMAP schema ({'; '.join(problems)}); this tool reads "
-            "databases written by COLMAP 3.6 or newer",
-            ExitCode.NOT_COLMAP,
+            "databases written by COLMAP 3.6 or newer"
+        )
+    triggers = sorted(
+        f"{name} (on {table})"
+        for kind, name, table in objects
+        if kind == "trigger" and table in ("matches", "two_view_geometries")
+    )
+    if writable and triggers:
+        raise NotColmap(
+            f"{path}: trigger(s) {', '.join(triggers)} would run during the edit or undo and "
+            "change rows that the undo log cannot restore; COLMAP defines none. Drop them, or "
+            "use --dry-run"
         )
 
 

@@ -7,19 +7,24 @@ the file with its own SQLite (notes §1.6).
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import sqlite3
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
 
-from xdg_filter.colmap.database import connect
-from xdg_filter.errors import MappingError
+from xdg_filter.colmap.database import open_read_only
+from xdg_filter.errors import MappingError, UsageError
 
 MAPPERS = ("incremental", "global")
+
+# What this tool wrote into a model folder, so that a later run replaces only its own models.
+MANIFEST = ".xdg-filter-models.json"
 
 
 @dataclass(frozen=True)
@@ -83,20 +88,24 @@ def colmap_log_level(verbose: bool):
 
 
 def copy_database(source: Path, target: Path) -> None:
-    """A WAL-safe copy (SQLite's backup API; ``shutil.copy`` can miss the -wal file)."""
-    src = connect(source, writable=False, lock_timeout=5.0)
+    """A WAL-safe copy (SQLite's backup API; ``shutil.copy`` can miss the -wal file), read
+    without leaving anything beside ``source``."""
+    reader = open_read_only(source, lock_timeout=5.0)
     try:
         dst = sqlite3.connect(target)
         try:
-            src.backup(dst)
+            reader.connection.backup(dst)
         finally:
             dst.close()
+        reader.check_unchanged(source)
     finally:
-        src.close()
+        reader.close()
 
 
 def prepare_output(output: Path) -> None:
     """Create the model folder (checked before the edit, so a bad --output edits nothing)."""
+    if output.exists() and not output.is_dir():
+        raise UsageError(f"{output}: --output must be a folder, and this is a file")
     try:
         output.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -105,13 +114,101 @@ def prepare_output(output: Path) -> None:
         raise MappingError(f"{output}: the model folder is not writable")
 
 
-def clear_previous_models(output: Path) -> None:
-    """Remove numbered model folders of an earlier run, so no stale model is left behind."""
+def model_files(folder: Path) -> dict[str, list[int]]:
+    """name -> [size, mtime_ns] of each file in a model folder (what the manifest records)."""
+    files = {}
+    for child in sorted(folder.iterdir()):
+        st = child.lstat()
+        files[child.name] = [st.st_size, st.st_mtime_ns]
+    return files
+
+
+def read_manifest(output: Path) -> dict[str, dict]:
+    try:
+        data = json.loads((output / MANIFEST).read_text(encoding="utf-8"))
+        return {str(k): v for k, v in data["models"].items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+def foreign_models(output: Path) -> list[str]:
+    """Numbered entries of ``output`` that are not models this tool wrote there, unchanged.
+
+    A folder is ours when the manifest lists it and its files have exactly the sizes and
+    modification times recorded when it was written.
+    """
     if not output.is_dir():
-        return
-    for child in output.iterdir():
-        if child.is_dir() and child.name.isdigit() and (child / "images.bin").exists():
-            shutil.rmtree(child)
+        return []
+    ours = read_manifest(output)
+    foreign = []
+    for child in sorted(output.iterdir()):
+        if not child.name.isdigit():
+            continue
+        own = (
+            child.name in ours
+            and child.is_dir()
+            and not child.is_symlink()
+            and model_files(child) == ours[child.name].get("files")
+        )
+        if not own:
+            foreign.append(child.name)
+    return foreign
+
+
+def check_model_output(output: Path, overwrite: bool) -> None:
+    """Before anything is scored: --output is a folder we may write, holding no numbered
+    model folder that this tool did not write (unless ``overwrite``)."""
+    if output.exists() and not output.is_dir():
+        raise UsageError(f"{output}: --output must be a folder, and this is a file")
+    parent = output if output.exists() else output.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UsageError(f"{output}: cannot write there (the folder {parent} is read-only)")
+    foreign = foreign_models(output)
+    if foreign and not overwrite:
+        raise UsageError(
+            f"{output}: holds numbered model folder(s) {', '.join(foreign)} that an earlier "
+            "run of xdg-filter did not write (or that changed since); nothing was scored. "
+            "Choose another --output, or pass --overwrite to replace them"
+        )
+
+
+def install_models(staging: Path, output: Path, overwrite: bool) -> None:
+    """Move the freshly mapped ``staging/<k>`` folders into ``output``.
+
+    Replaced: our own earlier models (also those beyond the new count, so no stale model is
+    left behind) and, with ``overwrite``, foreign numbered entries in the way. Nothing else
+    in ``output`` is touched.
+    """
+    new = sorted((c.name for c in staging.iterdir() if c.name.isdigit()), key=int)
+    ours = set(read_manifest(output))
+    foreign = set(foreign_models(output))
+    if foreign & set(new) and not overwrite:
+        raise UsageError(f"{output}: model folder(s) {sorted(foreign & set(new))} appeared")
+    for name in sorted((ours - foreign) | (foreign & set(new))):
+        target = output / name
+        if target.is_symlink() or not target.is_dir():
+            target.unlink(missing_ok=True)
+        else:
+            shutil.rmtree(target)
+    manifest = {}
+    for name in new:
+        os.replace(staging / name, output / name)
+        manifest[name] = {"files": model_files(output / name)}
+    text = json.dumps({"tool": "xdg-filter", "models": manifest}, indent=1)
+    partial = output / (MANIFEST + ".partial")
+    partial.write_text(text, encoding="utf-8")
+    os.replace(partial, output / MANIFEST)
+
+
+def database_tables(database: Path) -> set[str]:
+    reader = open_read_only(database, lock_timeout=5.0)
+    try:
+        rows = reader.connection.execute("SELECT name FROM sqlite_master WHERE type = 'table'")
+        return {r[0] for r in rows}
+    finally:
+        reader.close()
 
 
 def run_mapping(
@@ -126,14 +223,60 @@ def run_mapping(
     min_num_matches: int = 15,
     verbose: bool = False,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> MappingResult:
-    """Map ``database`` into ``output/<k>/`` and summarise every model."""
-    import pycolmap
+    """Map ``database`` into ``output/<k>/`` and summarise every model.
 
+    pycolmap maps into a private folder inside ``output``; only when it has finished are the
+    new models moved into place (see :func:`install_models`), so a failed or interrupted
+    mapping leaves ``output`` as it was.
+    """
     if mapper not in MAPPERS:
         raise ValueError(f"mapper must be one of {MAPPERS}")
     prepare_output(output)
-    clear_previous_models(output)
+    check_model_output(output, overwrite)
+    with tempfile.TemporaryDirectory(prefix=".xdg-filter-mapping-", dir=output) as staging:
+        result = map_into(
+            database,
+            images,
+            Path(staging),
+            mapper=mapper,
+            num_threads=num_threads,
+            seed=seed,
+            min_num_matches=min_num_matches,
+            verbose=verbose,
+            progress=progress,
+            images_total=images_total,
+        )
+        install_models(Path(staging), output, overwrite)
+    models = tuple(
+        ModelSummary(
+            m.registered,
+            m.points,
+            m.mean_reprojection_error,
+            m.image_names,
+            output / m.path.name,
+        )
+        for m in result.models
+    )
+    return MappingResult(mapper, models, images_total, output, result.seconds)
+
+
+def map_into(
+    database: Path,
+    images: Path | None,
+    output: Path,
+    *,
+    images_total: int,
+    mapper: str,
+    num_threads: int,
+    seed: int,
+    min_num_matches: int,
+    verbose: bool,
+    progress: bool,
+) -> MappingResult:
+    import pycolmap
+
     # pycolmap checks that image_path exists even when it reads no image (extract_colors off).
     image_path = str(images) if images is not None else str(database.parent)
     start = time.perf_counter()

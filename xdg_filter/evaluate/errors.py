@@ -1,4 +1,4 @@
-"""The one error the evaluation instruments raise."""
+"""The errors the evaluation instruments raise."""
 
 from __future__ import annotations
 
@@ -6,10 +6,15 @@ from xdg_filter.errors import ExitCode, XdgFilterError
 
 
 class EvaluationError(XdgFilterError, ValueError):
-    """Input an evaluation cannot use: a malformed pair list, labels without scores, one class only.
+    """Input an evaluation cannot use: a malformed pair list, one class only, no pairs.
 
-    Also a ``ValueError``, so notebook code can catch it without knowing our error tree. A
-    label/score mismatch is raised with ``ExitCode.SCORES``.
+    Also a ``ValueError``, so notebook code can catch it without knowing our error tree.
     """
 
     code = ExitCode.EVALUATION
+
+
+class ScoresMismatch(EvaluationError):
+    """Labels and scores that do not fit together (a labelled pair without a score, ...)."""
+
+    code = ExitCode.SCORES

@@ -17,8 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from xdg_filter.errors import ExitCode
-from xdg_filter.evaluate.errors import EvaluationError
+from xdg_filter.evaluate.errors import EvaluationError, ScoresMismatch
 from xdg_filter.scorers.file import read_score_lines
 
 if TYPE_CHECKING:
@@ -230,14 +229,13 @@ def read_scores_tsv(path: str | Path) -> dict[PairKey, float]:
     for line in read_score_lines(Path(path)):
         key = pair_key(line.image1, line.image2)
         if key in scores and scores[key] != line.p_match:
-            raise EvaluationError(
+            raise ScoresMismatch(
                 f"{line.where}: pair {line.image1} {line.image2} scored {line.p_match} here "
-                f"but {scores[key]} at {where[key]}",
-                ExitCode.SCORES,
+                f"but {scores[key]} at {where[key]}"
             )
         scores[key], where[key] = line.p_match, line.where
     if not scores:
-        raise EvaluationError(f"{path} holds no scores", ExitCode.SCORES)
+        raise ScoresMismatch(f"{path} holds no scores")
     return scores
 
 
@@ -265,9 +263,8 @@ def match_scores(
             parts.append(
                 f"{len(unscored)} pair(s) of known images have no score: {_listing(shown)}"
             )
-        raise EvaluationError(
-            f"{len(missing)} of {len(labelled)} labelled pairs have no score; " + "; ".join(parts),
-            ExitCode.SCORES,
+        raise ScoresMismatch(
+            f"{len(missing)} of {len(labelled)} labelled pairs have no score; " + "; ".join(parts)
         )
     p_match = np.array([scores[p.key] for p in labelled], dtype=np.float64)
     return labels, p_match

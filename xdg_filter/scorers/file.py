@@ -32,13 +32,10 @@ class ScoreLine:
     where: str  # "file:line", for messages
 
 
-def write_scores(
-    path: Path,
-    candidates: Sequence[CandidatePair],
-    p_match: dict[int, float],
-    comment: str | None = None,
-) -> int:
-    """Write every scored candidate (after a ``# comment`` line, if given); returns the count."""
+def format_scores(
+    candidates: Sequence[CandidatePair], p_match: dict[int, float], comment: str | None = None
+) -> str:
+    """Every scored candidate as TSV lines (after a ``# comment`` line, if given)."""
     lines = ([comment] if comment else []) + ["\t".join(COLUMNS)]
     for pair in candidates:
         if pair.pair_id in p_match:
@@ -47,8 +44,7 @@ def write_scores(
                 f"{pair.name1}\t{pair.name2}\t{p_match[pair.pair_id]:.6f}\t"
                 f"{pair.num_inliers}\t{pair.pair_id}"
             )
-    Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
-    return len(lines) - 1 - bool(comment)
+    return "\n".join(lines) + "\n"
 
 
 def check_tsv_safe(*names: str) -> None:

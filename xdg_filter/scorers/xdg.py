@@ -27,7 +27,7 @@ from xdg_filter.engine.score_store import (
     model_fingerprint,
     store_path_for,
 )
-from xdg_filter.errors import ExitCode, ImageError, WeightsError, XdgFilterError
+from xdg_filter.errors import ImageError, UsageError, WeightsError
 from xdg_filter.model.preprocess import DEFAULT_RESOLUTION, check_resolution, load_image
 from xdg_filter.model.weights import find_weights, how_to_get_weights, resolve_weights
 from xdg_filter.model.xdg import XDGClassifier, autocast_dtype, resolve_device
@@ -63,13 +63,11 @@ class XDGScorer:
             self.dtype = dtype
             self.amp = autocast_dtype(self.device, dtype)
         except ValueError as err:
-            raise XdgFilterError(str(err), ExitCode.USAGE) from None
+            raise UsageError(str(err)) from None
         if batch_size is not None and batch_size < 1:
-            raise XdgFilterError(f"batch size must be at least 1, not {batch_size}", ExitCode.USAGE)
+            raise UsageError(f"batch size must be at least 1, not {batch_size}")
         if cache_mem is not None and cache_mem < 0:
-            raise XdgFilterError(
-                f"cache memory must be >= 0 bytes, not {cache_mem}", ExitCode.USAGE
-            )
+            raise UsageError(f"cache memory must be >= 0 bytes, not {cache_mem}")
         self.batch_size = batch_size
         self.cache_mem = cache_mem
         self.score_cache = score_cache
