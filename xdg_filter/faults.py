@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import signal
+import time
 
 
 def fault_point(name: str) -> None:
@@ -17,3 +18,9 @@ def fault_point(name: str) -> None:
     rank = os.environ.get("XDG_FILTER_FAULT_RANK")
     if rank is None or rank == os.environ.get("RANK", "0"):
         os.kill(os.getpid(), signal.SIGKILL)
+
+
+def pause_point(name: str, seconds: float = 60.0) -> None:
+    """Sleep at ``name`` when ``XDG_FILTER_PAUSE=<name>`` (for tests that send Ctrl-C there)."""
+    if os.environ.get("XDG_FILTER_PAUSE") == name:
+        time.sleep(seconds)

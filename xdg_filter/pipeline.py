@@ -33,6 +33,7 @@ from xdg_filter.colmap.mapping import (
     run_mapping,
 )
 from xdg_filter.errors import ImageError, Interrupted, MappingError, ScoresError, UsageError
+from xdg_filter.faults import pause_point
 from xdg_filter.graph import Components, connected_components, splits
 from xdg_filter.outputs import PICTURE_SUFFIXES, Output, check_outputs, protected_files
 from xdg_filter.report import Report
@@ -326,6 +327,7 @@ def map_models(
     mapping = unfiltered = error = None
     try:
         progress(f"mapping the filtered database ({options.mapper}) into {options.map_output}")
+        pause_point("before-mapping")
         mapping = run_mapping(filtered, options.images, options.map_output, **common)
         if options.compare:
             progress("mapping the unfiltered database for --compare")

@@ -53,13 +53,42 @@ def check_tsv_safe(*names: str) -> None:
             raise ScoresError(f"image name {name!r} contains a tab or newline; cannot write TSV")
 
 
-def read_score_lines(path: Path) -> list[ScoreLine]:
+def read_score_text(path: Path) -> str:
+    """The whole score file as text, read once (so ``--scores <(cmd)``, a pipe, works).
+
+    UTF-8 (with or without a BOM) and UTF-16 with a BOM (what spreadsheet exports write) are
+    read; anything else, a folder, a device or a socket is a :class:`ScoresError`.
+    """
+    import stat
+
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        mode = Path(path).stat().st_mode
+        if stat.S_ISDIR(mode):
+            raise ScoresError(f"{path}: is a folder, not a score file")
+        if not (stat.S_ISREG(mode) or stat.S_ISFIFO(mode)):
+            raise ScoresError(f"{path}: not a regular file or pipe (a device or socket)")
+        data = Path(path).read_bytes()
     except FileNotFoundError:
         raise ScoresError(f"{path}: no such score file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ScoresError(f"{path}: cannot read the score file ({err})") from None
+    except OSError as err:
+        raise ScoresError(f"{path}: cannot read the score file ({err.strerror or err})") from None
+    encoding = "utf-16" if data[:2] in (b"\xff\xfe", b"\xfe\xff") else "utf-8-sig"
+    try:
+        text = data.decode(encoding)
+    except UnicodeDecodeError as err:
+        raise ScoresError(
+            f"{path}: not a text score file (byte {err.start} is not valid {encoding}; "
+            "expected UTF-8 TSV lines: image1, image2, p_match)"
+        ) from None
+    if "\0" in text:
+        raise ScoresError(f"{path}: not a text score file (it contains NUL bytes)")
+    return text
+
+
+def read_score_lines(path: Path, text: str | None = None) -> list[ScoreLine]:
+    """Parse a score file (``text``: its content, when it was already read)."""
+    if text is None:
+        text = read_score_text(path)
     columns: dict[str, int] | None = None
     lines = []
     for number, raw in enumerate(text.splitlines(), start=1):
@@ -133,15 +162,11 @@ def shorten(items: Sequence[str], limit: int = 10) -> str:
     return shown + (f", ... ({len(items) - limit} more)" if len(items) > limit else "")
 
 
-def read_shard_header(path: Path) -> tuple[int, int, int, str] | None:
+def read_shard_header(path: Path, text: str) -> tuple[int, int, int, str] | None:
     """(K, N, candidates, fingerprint) of a file written by ``--shard K/N``, else None."""
     from xdg_filter.distributed import SHARD_HEADER
 
-    try:
-        with open(path, encoding="utf-8") as handle:
-            first = handle.readline().strip()
-    except OSError:
-        return None  # read_score_lines reports it
+    first = text.split("\n", 1)[0].strip()
     if not first.startswith(SHARD_HEADER):
         return None
     try:
@@ -153,11 +178,16 @@ def read_shard_header(path: Path) -> tuple[int, int, int, str] | None:
         raise ScoresError(f"{path}:1: malformed shard header {first!r}") from None
 
 
-def check_shards(paths: Sequence[Path], candidates: Sequence[CandidatePair]) -> None:
+def check_shards(
+    paths: Sequence[Path], texts: Sequence[str], candidates: Sequence[CandidatePair]
+) -> None:
     """Shard files must be exactly 1..N of one split of these very candidates."""
     from xdg_filter.distributed import candidates_fingerprint
 
-    headers = [(path, read_shard_header(path)) for path in paths]  # a path given twice counts twice
+    # A path given twice counts twice.
+    headers = [
+        (path, read_shard_header(path, text)) for path, text in zip(paths, texts, strict=True)
+    ]
     shards = [(p, h) for p, h in headers if h is not None]
     if not shards:
         return
@@ -203,8 +233,13 @@ class FileScorer:
         self.note = note or ", ".join(map(str, self.paths))
 
     def score(self, inputs: ScoringInputs) -> PairScores:
-        check_shards(self.paths, inputs.candidates)
-        lines = [line for path in self.paths for line in read_score_lines(path)]
+        texts = [read_score_text(path) for path in self.paths]
+        check_shards(self.paths, texts, inputs.candidates)
+        lines = [
+            line
+            for path, text in zip(self.paths, texts, strict=True)
+            for line in read_score_lines(path, text)
+        ]
         p_match = match_scores_to_pairs(lines, inputs.image_names)
         missing = [c for c in inputs.candidates if c.pair_id not in p_match]
         if missing:

@@ -1,0 +1,299 @@
+"""Nothing lost, whatever the input: outputs that would destroy something, model folders the
+tool did not write, undo logs of other databases, honest dry runs and interrupts."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pytest
+from clirun import xdg, xdg_json, xdg_process
+from synthetic import build_synthetic_doppelgangers, file_hash, known_answer_scores, row_hashes
+
+from xdg_filter.colmap.edit import undo_log_path
+from xdg_filter.errors import ExitCode
+
+
+def state(database):
+    """What must not change: the database's rows and the undo log's bytes."""
+    log = undo_log_path(database)
+    return row_hashes(database), file_hash(log) if log.exists() else None
+
+
+# -- outputs that resolve to something precious ----------------------------------------------
+
+
+@pytest.mark.parametrize("dry_run", [True, False])
+@pytest.mark.parametrize("target", ["database", "wal", "undo_log", "score_store", "scores_in"])
+def test_an_output_on_the_database_or_its_side_files_is_refused_before_scoring(
+    synthetic, scores_file, target, dry_run
+):
+    db = synthetic.database
+    assert xdg(db, "--scores", scores_file, "-q").exit_code == 0  # an undo log exists now
+    paths = {
+        "database": db,
+        "wal": db.with_name(db.name + "-wal"),
+        "undo_log": undo_log_path(db),
+        "score_store": db.with_name(db.name + ".xdg-scores.sqlite"),
+        "scores_in": scores_file,
+    }
+    before, scores_before = state(db), file_hash(scores_file)
+    result = xdg(db, "--scores", scores_file, *(["--dry-run"] if dry_run else []),
+                 "--scores-out", paths[target])  # fmt: skip
+    assert result.exit_code == ExitCode.USAGE, result.stderr
+    assert "would destroy it" in result.stderr
+    assert state(db) == before and file_hash(scores_file) == scores_before
+
+
+def test_symlinks_dotdot_and_hard_links_to_the_database_are_seen_through(
+    synthetic, scores_file, tmp_path
+):
+    db = synthetic.database
+    link = tmp_path / "innocent.tsv"
+    link.symlink_to(db)
+    hard = tmp_path / "hard.tsv"
+    os.link(db, hard)
+    dotted = tmp_path / "x" / ".." / db.relative_to(tmp_path)
+    (tmp_path / "x").mkdir()
+    dangling = tmp_path / "later.tsv"
+    dangling.symlink_to(db.with_name(db.name + "-journal"))  # does not exist (yet)
+    picture = tmp_path / "graph.png"
+    picture.symlink_to(db)
+    before = state(db)
+    for option, path in [("--scores-out", p) for p in (link, hard, dotted, dangling)] + [
+        ("--graph-png", picture)
+    ]:
+        result = xdg(db, "--scores", scores_file, "--dry-run", option, path)
+        assert result.exit_code == ExitCode.USAGE, (option, path, result.stderr)
+    result = xdg(db, "--scores", scores_file, "--pairs-out", tmp_path / "p", "--scores-out",
+                 tmp_path / "p.kept.txt")  # fmt: skip
+    assert result.exit_code == ExitCode.USAGE and "same file" in result.stderr
+    assert state(db) == before
+
+
+@pytest.mark.parametrize(
+    "case, words",
+    [
+        ("missing_folder", "does not exist"),
+        ("folder", "is a folder"),
+        ("read_only", "read-only"),
+        ("fifo", "not a regular file"),
+        ("bad_picture", "unsupported file type"),
+    ],
+)
+def test_unwritable_outputs_are_refused_before_scoring(
+    synthetic, scores_file, tmp_path, case, words
+):
+    target = {
+        "missing_folder": tmp_path / "nope" / "s.tsv",
+        "folder": tmp_path,
+        "read_only": tmp_path / "ro.tsv",
+        "fifo": tmp_path / "fifo.tsv",
+        "bad_picture": tmp_path / "graph.gif",
+    }[case]
+    if case == "read_only":
+        target.write_text("keep me\n")
+        target.chmod(0o444)
+    if case == "fifo":
+        os.mkfifo(target)
+    option = "--graph-png" if case == "bad_picture" else "--scores-out"
+    before = state(synthetic.database)
+    result = xdg(synthetic.database, "--scores", scores_file, option, target)
+    assert result.exit_code == ExitCode.USAGE and words in result.stderr, result.stderr
+    assert state(synthetic.database) == before  # refused before the edit too
+    if case == "read_only":
+        assert target.read_text() == "keep me\n"
+
+
+def test_a_score_cache_that_is_someone_elses_database_is_refused(synthetic, tmp_path):
+    other = build_synthetic_doppelgangers(tmp_path / "other").database
+    before = file_hash(other)
+    result = xdg(synthetic.database, "--scorer", "geometric", "--score-cache", other, "--dry-run")
+    assert result.exit_code == ExitCode.USAGE and "not a score store" in result.stderr
+    assert file_hash(other) == before
+
+
+def limit_file_size(limit: int):
+    """In the child: files may not grow past ``limit`` bytes (EFBIG, as a full disk fails)."""
+
+    def preexec():
+        import resource
+
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    return preexec
+
+
+def test_a_failed_output_write_is_a_clean_error_and_nothing_is_edited(
+    synthetic, scores_file, tmp_path
+):
+    # A dry run writes nothing else, so the export is the first write to hit the limit.
+    before = state(synthetic.database)
+    out = tmp_path / "exported.tsv"
+    out.write_text("an older export\n")
+    result = subprocess.run(
+        [sys.executable, "-m", "xdg_filter", str(synthetic.database), "--scores", str(scores_file),
+         "--dry-run", "--scores-out", str(out)],
+        capture_output=True, text=True, preexec_fn=limit_file_size(1000), timeout=120,
+    )  # fmt: skip
+    assert result.returncode == ExitCode.OUTPUT, result.stderr
+    assert "cannot write" in result.stderr and "Traceback" not in result.stderr
+    assert state(synthetic.database) == before
+    assert out.read_text() == "an older export\n"  # the old file is whole
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".partial")]
+
+
+# -- model folders ---------------------------------------------------------------------------
+
+
+def test_then_map_never_touches_what_it_did_not_write(synthetic, scores_file, tmp_path):
+    out = tmp_path / "models"
+    (out / "7").mkdir(parents=True)
+    (out / "7" / "cameras.txt").write_text("a user's model\n")
+    (out / "README.txt").write_text("my notes\n")
+    before = state(synthetic.database)
+    result = xdg(synthetic.database, "--scores", scores_file, "--then-map", "--output", out)
+    assert result.exit_code == ExitCode.USAGE and "--overwrite" in result.stderr
+    assert state(synthetic.database) == before  # refused before scoring: nothing edited
+    assert (out / "7" / "cameras.txt").read_text() == "a user's model\n"
+
+    shutil.rmtree(out / "7")
+    code, report = xdg_json(
+        synthetic.database, "--scores", scores_file, "--then-map", "--output", out
+    )
+    assert code == 0 and len(report["mapping"]["models"]) == 2
+    assert (out / "README.txt").read_text() == "my notes\n"
+    assert sorted(p.name for p in out.iterdir() if p.name.isdigit()) == ["0", "1"]
+    assert not [p for p in out.iterdir() if p.name.startswith(".xdg-filter-mapping")]
+
+    # Its own models are replaced by the next run; a model the user changed is not.
+    assert xdg(synthetic.database, "--undo", "-q").exit_code == 0
+    code, report = xdg_json(
+        synthetic.database, "--scores", scores_file, "--then-map", "--output", out
+    )
+    assert code == 0
+    (out / "0" / "notes.txt").write_text("edited by hand\n")
+    assert xdg(synthetic.database, "--undo", "-q").exit_code == 0
+    result = xdg(synthetic.database, "--scores", scores_file, "--then-map", "--output", out)
+    assert result.exit_code == ExitCode.USAGE and "0" in result.stderr
+    result = xdg(
+        synthetic.database, "--scores", scores_file, "--then-map", "--output", out, "--overwrite"
+    )
+    assert result.exit_code == 0 and not (out / "0" / "notes.txt").exists()
+    assert (out / "README.txt").read_text() == "my notes\n"
+
+
+# -- undo knows its database -----------------------------------------------------------------
+
+
+def test_undo_refuses_the_undo_log_of_a_re_extracted_database_even_with_force(
+    synthetic, scores_file, tmp_path
+):
+    db = synthetic.database
+    twin = tmp_path / "twin" / "database.db"
+    twin.parent.mkdir()
+    shutil.copy(db, twin)
+    assert xdg(db, "--scores", scores_file, "-q").exit_code == 0
+    # The twin: same images, ids and names, other keypoints (as a re-extraction gives).
+    conn = sqlite3.connect(twin)
+    conn.execute("UPDATE keypoints SET data = substr(data, 1, length(data) - 24), rows = rows - 1")
+    conn.commit()
+    conn.close()
+    shutil.copy(undo_log_path(db), undo_log_path(twin))
+    before = row_hashes(twin)
+    for extra in ((), ("--force",)):
+        result = xdg(twin, "--undo", *extra)
+        assert result.exit_code == ExitCode.UNDO, result.stderr
+        assert "belongs to another database" in result.stderr and "keypoints" in result.stderr
+    assert row_hashes(twin) == before
+
+
+def test_undo_dry_run_previews_and_changes_nothing(synthetic, scores_file):
+    db = synthetic.database
+    assert xdg(db, "--scores", scores_file, "-q").exit_code == 0
+    before, digest = state(db), file_hash(db)
+    code, out = xdg_json(db, "--undo", "--dry-run")
+    assert code == 0 and out["dry_run"] is True and out["pairs_to_restore"] == 4
+    assert out["pairs_restored"] == 0
+    assert state(db) == before and file_hash(db) == digest
+    assert xdg(db, "--undo", "-q").exit_code == 0  # the real undo is still there to do
+
+
+# -- honest read-only opens ------------------------------------------------------------------
+
+
+def test_a_dry_run_reads_a_hot_journal_as_the_next_writer_would(tmp_path):
+    scene = build_synthetic_doppelgangers(tmp_path / "scene")
+    db = scene.database
+    scores = known_answer_scores(scene, tmp_path / "scores.tsv")
+    conn = sqlite3.connect(db)
+    conn.execute("PRAGMA journal_mode=DELETE")
+    conn.close()
+    # A writer killed mid-transaction, with its pages already spilled into the file.
+    code = (
+        "import os, signal, sqlite3\n"
+        f"c = sqlite3.connect({str(db)!r}, isolation_level=None)\n"
+        "c.execute('PRAGMA cache_size=1'); c.execute('BEGIN')\n"
+        "c.execute('DELETE FROM two_view_geometries')\n"
+        "c.execute('CREATE TABLE filler (x)')\n"
+        "c.executemany('INSERT INTO filler VALUES (?)', [(os.urandom(3000),)] * 400)\n"
+        "os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=False)
+    journal = db.with_name(db.name + "-journal")
+    assert journal.exists() and journal.stat().st_size > 0
+    digests = file_hash(db), file_hash(journal)
+    code, dry = xdg_json(db, "--scores", scores, "--dry-run")
+    assert code == 0, dry
+    assert (file_hash(db), file_hash(journal)) == digests  # nothing touched
+    assert dry["pairs"]["candidates"] > 0 and any("hot journal" in w for w in dry["warnings"])
+    code, real = xdg_json(db, "--scores", scores)
+    assert code == 0 and real["pairs"] == dry["pairs"]
+
+
+def test_a_writer_appearing_during_a_snapshot_read_is_detected(synthetic):
+    from xdg_filter.colmap.database import ColmapDatabase
+    from xdg_filter.errors import DatabaseChanged
+
+    db = synthetic.database
+    with pytest.raises(DatabaseChanged), ColmapDatabase.open(db, writable=False) as reader:
+        reader.list_pairs()
+        conn = sqlite3.connect(db)
+        conn.execute("UPDATE images SET name = name")
+        conn.commit()
+        conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        conn.close()
+
+
+# -- interrupts ------------------------------------------------------------------------------
+
+
+def test_ctrl_c_while_mapping_after_the_edit_says_the_edit_committed(
+    synthetic, scores_file, tmp_path
+):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "xdg_filter", str(synthetic.database), "--scores", str(scores_file),
+         "--then-map", "--output", str(tmp_path / "m")],
+        env={**os.environ, "XDG_FILTER_PAUSE": "before-mapping"},
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    lines = []
+    for line in proc.stderr:  # the progress line comes once the edit has committed
+        lines.append(line)
+        if "mapping the filtered database" in line:
+            break
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, rest = proc.communicate(timeout=120)
+    stderr = "".join(lines) + rest
+    assert proc.returncode == ExitCode.INTERRUPTED, stderr
+    assert "after the edit committed" in stderr and "--undo" in stderr
+    assert "not edited" not in stderr and "unchanged" not in stderr
+    result = xdg_process(synthetic.database, "--undo")
+    assert result.returncode == 0 and "restored 4 pair(s)" in result.stderr
