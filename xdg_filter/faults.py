@@ -20,7 +20,9 @@ def fault_point(name: str) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
 
-def pause_point(name: str, seconds: float = 60.0) -> None:
-    """Sleep at ``name`` when ``XDG_FILTER_PAUSE=<name>`` (for tests that send Ctrl-C there)."""
-    if os.environ.get("XDG_FILTER_PAUSE") == name:
-        time.sleep(seconds)
+def pause_point(name: str) -> None:
+    """Sleep at ``name`` when ``XDG_FILTER_PAUSE=<name>[:seconds]`` (default 3 s), so that a
+    test can interrupt, or race another process against, a run standing exactly there."""
+    wanted, _, seconds = os.environ.get("XDG_FILTER_PAUSE", "").partition(":")
+    if wanted == name:
+        time.sleep(float(seconds or 3.0))

@@ -39,7 +39,7 @@ from xdg_filter.colmap.undo_log import (
     undo_log_path,
 )
 from xdg_filter.errors import DatabaseChanged, Interrupted, UndoError
-from xdg_filter.faults import fault_point
+from xdg_filter.faults import fault_point, pause_point
 
 
 @dataclass(frozen=True)
@@ -108,6 +108,7 @@ def apply_edit(
         run_id = log.record_run(removed, p_match, mode, tables, run_info or {})
         seconds_undo_log = time.perf_counter() - clock
         fault_point("after-undo-log")
+        pause_point("after-undo-log")
         began = False
         try:
             conn.execute("BEGIN IMMEDIATE")
