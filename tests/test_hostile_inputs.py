@@ -1,0 +1,217 @@
+"""Generated hostile inputs: malformed score files, corrupted databases, odd output paths.
+
+For each, the run ends with a documented exit code (never 1, never a traceback) and the
+database and its undo log are unchanged unless the run was meant to edit and succeeded.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+import sqlite3
+import tempfile
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from synthetic import build_synthetic_doppelgangers, known_answer_scores
+
+from xdg_filter.cli import main
+from xdg_filter.colmap.edit import undo_log_path
+from xdg_filter.errors import ExitCode
+
+DOCUMENTED = {int(code) for code in ExitCode} - {ExitCode.INTERNAL}
+SETTINGS = settings(
+    max_examples=40,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("hostile")
+    scene = build_synthetic_doppelgangers(folder / "scene")
+    scores = known_answer_scores(scene, folder / "scores.tsv")
+    return scene.database, scores
+
+
+def digest(path: Path) -> str | None:
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.exists() else None
+
+
+def run_cli(*args) -> tuple[int, str]:
+    result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=True)
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        raise AssertionError(f"traceback for {args}: {result.exception!r}") from result.exception
+    assert result.exit_code in DOCUMENTED, (args, result.exit_code, result.stderr)
+    assert "Traceback" not in result.stderr
+    return result.exit_code, result.stderr
+
+
+class Workspace:
+    """A fresh copy of the base database (and nothing else) per example."""
+
+    def __init__(self, base):
+        self.folder = Path(tempfile.mkdtemp(prefix="xdg-hostile-"))
+        self.database = self.folder / "database.db"
+        shutil.copy(base[0], self.database)
+        self.scores = base[1]
+
+    def snapshot(self):
+        return digest(self.database), digest(undo_log_path(self.database))
+
+    def close(self):
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+score_line = st.one_of(
+    st.text(max_size=80),
+    st.builds(
+        lambda a, b, p: f"{a}\t{b}\t{p}",
+        st.sampled_from(["A_camera000001_frame000000.png", "B_camera000001_frame000001.png", "x"]),
+        st.sampled_from(["A_camera000001_frame000001.png", "B_camera000001_frame000000.png", ""]),
+        st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=8)),
+    ),
+)
+
+
+@SETTINGS
+@given(
+    content=st.one_of(
+        st.binary(max_size=400),
+        st.lists(score_line, max_size=12).map(lambda lines: "\n".join(lines).encode()),
+        st.lists(score_line, max_size=12).map(lambda ls: "\n".join(ls).encode("utf-16")),
+    )
+)
+def test_malformed_score_files_give_a_documented_code_and_change_nothing(base, content):
+    space = Workspace(base)
+    try:
+        scores = space.folder / "hostile.tsv"
+        scores.write_bytes(content)
+        before = space.snapshot()
+        code, _ = run_cli(space.database, "--scores", scores)
+        if code != 0:
+            assert space.snapshot() == before
+    finally:
+        space.close()
+
+
+corruption = st.one_of(
+    st.tuples(st.just("flip"), st.integers(100, 10**6), st.binary(min_size=1, max_size=64)),
+    st.tuples(st.just("truncate"), st.integers(0, 10**6), st.just(b"")),
+    st.tuples(
+        st.just("sql"),
+        st.integers(0, 8),
+        st.sampled_from([b"", b"\x00" * 7, b"\xff" * 48, "é".encode()]),
+    ),
+)
+
+SQL_CORRUPTIONS = [
+    "UPDATE keypoints SET data = ? WHERE image_id = 1",
+    "UPDATE two_view_geometries SET data = ? WHERE pair_id = "
+    "(SELECT max(pair_id) FROM two_view_geometries WHERE rows > 0)",
+    "UPDATE two_view_geometries SET rows = 'many' WHERE pair_id = "
+    "(SELECT max(pair_id) FROM two_view_geometries WHERE rows > 0) AND ? IS NOT NULL",
+    "UPDATE images SET name = ? WHERE image_id = 2",
+    # Another tool's images table, without COLMAP's UNIQUE name, holding a duplicate.
+    "SCRIPT: CREATE TABLE images2 AS SELECT * FROM images; DROP TABLE images; "
+    "ALTER TABLE images2 RENAME TO images; "
+    "UPDATE images SET name = (SELECT name FROM images WHERE image_id = 1) WHERE image_id = 2;",
+    "SCRIPT: CREATE TRIGGER sneaky AFTER UPDATE ON two_view_geometries "
+    "BEGIN DELETE FROM images; END;",
+    "UPDATE images SET name = '../../etc/' || name WHERE ? IS NOT NULL",
+    "UPDATE cameras SET params = ? WHERE camera_id = 1",
+    "DELETE FROM images WHERE image_id = 3 AND ? IS NOT NULL",
+]
+
+
+def corrupt(database: Path, kind: str, where: int, data: bytes) -> None:
+    if kind == "flip":
+        blob = bytearray(database.read_bytes())
+        offset = where % max(len(blob) - len(data), 1)
+        blob[offset : offset + len(data)] = data
+        database.write_bytes(bytes(blob))
+    elif kind == "truncate":
+        blob = database.read_bytes()
+        database.write_bytes(blob[: where % len(blob)])
+    else:
+        statement = SQL_CORRUPTIONS[where]
+        conn = sqlite3.connect(database)
+        if statement.startswith("SCRIPT:"):
+            conn.executescript(statement.removeprefix("SCRIPT:"))
+        else:
+            conn.execute(statement, (data,))
+        conn.commit()
+        conn.close()
+
+
+@SETTINGS
+@given(case=corruption, scorer=st.sampled_from(["file", "geometric"]), dry=st.booleans())
+def test_corrupted_databases_give_a_documented_code_and_change_nothing(base, case, scorer, dry):
+    space = Workspace(base)
+    try:
+        corrupt(space.database, *case)
+        before = space.snapshot()
+        args = ["--scores", space.scores] if scorer == "file" else ["--scorer", "geometric"]
+        code, _ = run_cli(space.database, *args, "--images", space.folder,
+                          *(["--dry-run"] if dry else []))  # fmt: skip
+        if code != 0 or dry:
+            assert space.snapshot() == before
+        # Undo of whatever happened must be clean too.
+        undo_code, _ = run_cli(space.database, "--undo")
+        assert undo_code in (ExitCode.OK, ExitCode.UNDO, ExitCode.NOT_SQLITE, ExitCode.NOT_COLMAP,
+                             ExitCode.DATABASE_MISSING)  # fmt: skip
+    finally:
+        space.close()
+
+
+odd_path = st.sampled_from(
+    [
+        "{db}",
+        "{db}-wal",
+        "{db}-journal",
+        "{db}.xdg-undo.sqlite",
+        "{db}.xdg-undo.lock",
+        "{db}.xdg-scores.sqlite",
+        "{folder}/link-to-db",
+        "{folder}/sub/../database.db",
+        "{folder}/missing/out.tsv",
+        "{folder}",
+        "{folder}/fifo",
+        "/dev/null",
+        "{folder}/ok.tsv",
+        "{folder}/graph.bmp",
+    ]
+)
+
+
+@SETTINGS
+@given(
+    option=st.sampled_from(["--scores-out", "--graph-png", "--pairs-out", "--output"]),
+    template=odd_path,
+    dry=st.booleans(),
+)
+def test_odd_output_paths_never_overwrite_the_database_or_the_undo_log(base, option, template, dry):
+    import os
+
+    space = Workspace(base)
+    try:
+        (space.folder / "sub").mkdir()
+        (space.folder / "link-to-db").symlink_to(space.database)
+        os.mkfifo(space.folder / "fifo")
+        # A first run, so that an undo log exists to be protected.
+        run_cli(space.database, "--scores", space.scores, "-q")
+        before = space.snapshot()
+        path = template.format(db=space.database, folder=space.folder)
+        extra = ["--then-map"] if option == "--output" else []
+        code, _ = run_cli(space.database, "--scores", space.scores, "--dry-run" if dry else "-q",
+                          option, path, *extra)  # fmt: skip
+        if code != 0 or dry:
+            assert space.snapshot() == before
+        assert digest(space.database) is not None
+        assert sqlite3.connect(space.database).execute("SELECT count(*) FROM images").fetchone()
+    finally:
+        space.close()
