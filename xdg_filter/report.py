@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from xdg_filter.colmap.database import CandidatePair, PairListing
-from xdg_filter.colmap.edit import EditResult
+from xdg_filter.colmap.edit import EditResult, undo_command
 from xdg_filter.colmap.mapping import MappingResult
 from xdg_filter.graph import Components
 
@@ -139,7 +139,7 @@ class Report:
         if self.edit is not None:
             lines.append(
                 f"  edit        {self.remove_mode}, run {self.edit.run_id} in {self.edit.undo_log}"
-                f" (undo: xdg-filter '{self.database}' --undo)"
+                f" (undo: {undo_command(self.database)})"
             )
         elif self.dry_run:
             lines.append("  edit        none (--dry-run): the database is unchanged")
