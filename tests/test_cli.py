@@ -337,3 +337,12 @@ def test_an_output_folder_that_cannot_be_created_is_refused_before_the_edit(
         synthetic.database, "--scores", scores_file, "--then-map", "--output", blocker / "models"
     )
     assert result.exit_code == ExitCode.USAGE and "cannot create the model folder" in result.stderr
+
+
+def test_the_readme_exit_code_table_is_the_generated_one():
+    from pathlib import Path
+
+    from xdg_filter.errors import exit_code_table
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    assert exit_code_table(markdown=True) in readme
