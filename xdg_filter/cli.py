@@ -11,16 +11,24 @@ from xdg_filter import __version__
 from xdg_filter.cli_common import fail
 from xdg_filter.cli_evaluate import evaluate
 from xdg_filter.cli_extras import demo_command, weights_command
+from xdg_filter.cli_options import (
+    PATH,
+    fill,
+    images_option,
+    json_option,
+    min_inliers_option,
+    scorer_option,
+    threshold_option,
+    xdg_model_options,
+)
 from xdg_filter.cli_train import train
 from xdg_filter.colmap.edit import RemoveMode
 from xdg_filter.colmap.mapping import MAPPERS
+from xdg_filter.defaults import DEFAULT_LOCK_TIMEOUT, DEFAULT_THRESHOLD
 from xdg_filter.distributed import DistributedScorer, ShardSpec, Worker
 from xdg_filter.errors import Interrupted, MappingError, XdgFilterError, exit_code_table
 from xdg_filter.evaluate.sweep import format_sweep_table
 from xdg_filter.pipeline import (
-    DEFAULT_LOCK_TIMEOUT,
-    DEFAULT_MIN_INLIERS,
-    DEFAULT_THRESHOLD,
     FilterOptions,
     run,
     score_read_only,
@@ -28,7 +36,7 @@ from xdg_filter.pipeline import (
     sweep,
     undo,
 )
-from xdg_filter.scorers import SCORER_NAMES, ScorerOptions, make_scorer
+from xdg_filter.scorers import ScorerOptions, make_scorer
 
 FILTER_HELP = f"""Remove doppelganger pairs from a COLMAP database before mapping.
 
@@ -76,41 +84,17 @@ def main() -> None:
 
 
 @main.command("filter", help=FILTER_HELP, context_settings={"max_content_width": 100})
-@click.argument("database", type=click.Path(path_type=Path))
-@click.option(
-    "--images",
-    type=click.Path(path_type=Path),
-    help="The image folder of the database (COLMAP's --image_path); the XDG scorer reads the images.",
-)
-@click.option(
-    "--scorer",
-    type=click.Choice(SCORER_NAMES),
-    default="auto",
-    show_default=True,
-    help="auto: --scores files when given, else XDG when its weights are found, else the weight-free geometric scorer (reads only the database).",
-)
+@click.argument("database", type=PATH)
+@images_option()
+@scorer_option()
 @click.option(
     "--scores",
-    "scores",
     multiple=True,
-    type=click.Path(path_type=Path),
+    type=PATH,
     help="Apply scores computed elsewhere (TSV: image1 image2 p_match [inliers pair_id]). Repeatable; implies --scorer file.",
 )
-@click.option(
-    "--threshold",
-    "-t",
-    type=click.FloatRange(0, 1),
-    default=DEFAULT_THRESHOLD,
-    show_default=True,
-    help="Remove a pair iff p(match) < THRESHOLD. Higher removes more.",
-)
-@click.option(
-    "--min-inliers",
-    type=click.IntRange(1),
-    default=DEFAULT_MIN_INLIERS,
-    show_default=True,
-    help="Pairs with fewer verified inliers are counted, left untouched and never scored (the mapper's min_num_matches).",
-)
+@threshold_option()
+@min_inliers_option()
 @click.option(
     "--remove-mode",
     type=click.Choice([m.value for m in RemoveMode]),
@@ -139,7 +123,7 @@ def main() -> None:
 )
 @click.option(
     "--scores-out",
-    type=click.Path(path_type=Path),
+    type=PATH,
     help="Write every scored pair as TSV (image1 image2 p_match inliers pair_id).",
 )
 @click.option(
@@ -149,8 +133,8 @@ def main() -> None:
 )
 @click.option(
     "--graph-png",
-    type=click.Path(path_type=Path),
-    help="Draw the match graph: kept pairs grey, removed pairs red, components after filtering coloured.",
+    type=PATH,
+    help="Draw the match graph (.png or .jpg): kept pairs grey, removed pairs red, components after filtering coloured.",
 )
 @click.option(
     "--sweep",
@@ -165,7 +149,7 @@ def main() -> None:
 )
 @click.option(
     "--output",
-    type=click.Path(path_type=Path),
+    type=PATH,
     help="Where --then-map writes models (OUTPUT/0, OUTPUT/1, ...). Default: sparse-xdg/ next to the database.",
 )
 @click.option(
@@ -195,31 +179,7 @@ def main() -> None:
     show_default=True,
     help="Mapper random seed, for reproducible models.",
 )
-@click.option(
-    "--weights",
-    type=click.Path(path_type=Path),
-    help="XDG checkpoint (xdg.pth). Default: $XDG_FILTER_WEIGHTS, then ~/.cache/xdg-filter/xdg.pth.",
-)
-@click.option(
-    "--device", default="auto", show_default=True, help="XDG device: auto, cpu, cuda, cuda:N."
-)
-@click.option(
-    "--batch-size", type=click.IntRange(1), help="XDG pairs per forward pass (default: automatic)."
-)
-@click.option(
-    "--resolution",
-    type=click.IntRange(14),
-    default=560,
-    show_default=True,
-    help="XDG input size (square, a multiple of 14).",
-)
-@click.option(
-    "--dtype",
-    type=click.Choice(["auto", "fp32", "bf16", "fp16"]),
-    default="auto",
-    show_default=True,
-    help="XDG compute precision (auto: bf16 on CUDA, fp16 before Ampere, fp32 on CPU).",
-)
+@xdg_model_options
 @click.option(
     "--cache-mem",
     type=click.IntRange(1),
@@ -233,14 +193,13 @@ def main() -> None:
 )
 @click.option(
     "--score-cache",
-    type=click.Path(path_type=Path),
+    type=PATH,
     help="XDG: where the resumable score store lives (default: beside the database). An interrupted run resumes from it; a changed image or model invalidates exactly its entries.",
 )
 @click.option(
     "--compile",
-    "compile_model",
     is_flag=True,
-    help="XDG: torch.compile the pair pass (CUDA; slower start, faster steady state).",
+    help="XDG: torch.compile the pair pass (slower start, faster steady state).",
 )
 @click.option(
     "--decode-workers", type=click.IntRange(1), help="XDG: image decoding threads (default 4)."
@@ -262,58 +221,31 @@ def main() -> None:
     show_default=True,
     help="Seconds to wait for another process's write lock.",
 )
-@click.option(
-    "--json", "as_json", is_flag=True, help="Print the report as one JSON object on stdout."
-)
-@click.option("--verbose", "-v", is_flag=True, help="Show COLMAP's own log lines.")
+@json_option(help="Print the report as one JSON object on stdout.")
+@click.option("--verbose", "-v", is_flag=True, help="Show COLMAP's own logs.")
 @click.option(
     "--quiet", "-q", is_flag=True, help="No summary on stderr (errors and warnings still print)."
 )
 def filter_command(database, **kw) -> None:
+    """Parse, then hand over to the handler of the mode asked for."""
     quiet, as_json = kw.pop("quiet"), kw.pop("as_json")
     check_usage(kw)
     try:
         if kw["do_undo"]:
             undo_handler(database, kw, quiet=quiet, as_json=as_json)
             return
-        options = FilterOptions(
+        options = fill(
+            FilterOptions,
+            kw,
             database=database,
-            images=kw["images"],
-            threshold=kw["threshold"],
-            min_inliers=kw["min_inliers"],
-            remove_mode=kw["remove_mode"],
-            delete_matches=kw["delete_matches"],
-            dry_run=kw["dry_run"],
-            scores_out=kw["scores_out"],
-            pairs_out=kw["pairs_out"],
-            graph_png=kw["graph_png"],
-            then_map=kw["then_map"],
-            output=kw["output"],
-            mapper=kw["mapper"],
-            compare=kw["compare"],
-            num_threads=kw["num_threads"],
-            seed=kw["seed"],
-            verbose=kw["verbose"],
             progress=not quiet,
-            lock_timeout=kw["lock_timeout"],
-            overwrite=kw["overwrite"],
             reads=tuple(Path(p) for p in kw["scores"]),
             score_store=None if kw["no_score_cache"] else kw["score_cache"],
         )
-        scorer_options = ScorerOptions(
-            scores=kw["scores"],
-            weights=kw["weights"],
-            device=kw["device"],
-            batch_size=kw["batch_size"],
-            resolution=kw["resolution"],
-            skip_unreadable=kw["skip_unreadable"],
-            dtype=kw["dtype"],
-            cache_mem=kw["cache_mem"],
-            no_score_cache=kw["no_score_cache"],
-            score_cache=kw["score_cache"],
-            compile=kw["compile_model"],
-            workers=kw["decode_workers"],
-        )
+        scorer_options = fill(ScorerOptions, kw)
+        if kw["shard"]:
+            shard_handler(options, kw["scorer"], scorer_options, kw["shard"], quiet=quiet)
+            return
         worker = Worker.from_env()
         if worker is not None:
             worker.init()
@@ -324,58 +256,61 @@ def filter_command(database, **kw) -> None:
             scorer = make_scorer(kw["scorer"], scorer_options)
             return scorer if worker is None else DistributedScorer(scorer, worker)
 
-        if kw["shard"]:
-            shard = ShardSpec.parse(kw["shard"])
-            count = score_shard(
-                options, make_scorer(kw["scorer"], scorer_options), shard, kw["scores_out"]
-            )
-            if not quiet:
-                click.echo(
-                    f"xdg-filter: shard {kw['shard']}: {count} pairs scored into {kw['scores_out']}",
-                    err=True,
-                )
-            return
         if worker is not None and worker.rank != 0:
             score_read_only(options, make)  # rank 0 alone decides, edits, maps and reports
             return
         if kw["do_sweep"]:
-            scorer_name, rows = sweep(options, make)
-            if not quiet:
-                click.echo(
-                    f"xdg-filter: {database} ({scorer_name}): what each threshold would remove",
-                    err=True,
-                )
-                click.echo(format_sweep_table(rows), err=True)
-            if as_json:
-                payload = {
-                    "database": str(database),
-                    "scorer": scorer_name,
-                    "min_inliers": options.min_inliers,
-                }
-                click.echo(json.dumps({**payload, "sweep": [r.to_json() for r in rows]}, indent=2))
+            sweep_handler(options, make, quiet=quiet, as_json=as_json)
             return
-        report = run(
-            options,
-            make,
-            progress=(lambda m: None)
-            if quiet
-            else (lambda m: click.echo(f"xdg-filter: {m}", err=True)),
-        )
+        filter_handler(options, make, quiet=quiet, as_json=as_json)
     except XdgFilterError as err:
         fail(err)
     except KeyboardInterrupt:
-        # Only the steps before the edit let a bare Ctrl-C through (run() says what the edit
-        # did once it has begun).
+        # run() says what the edit did once it has begun; a bare Ctrl-C comes from before it.
         fail(Interrupted("interrupted before the edit: the database is unchanged"))
+
+
+def filter_handler(options: FilterOptions, make, *, quiet: bool, as_json: bool) -> None:
+    """The filter run itself: score, decide, edit, map; print the summary and JSON."""
+    say = (lambda m: None) if quiet else (lambda m: click.echo(f"xdg-filter: {m}", err=True))
+    report = run(options, make, progress=say)
     if not quiet:
         click.echo(report.summary(), err=True)
-    elif report.warnings:
+    else:
         for warning in report.warnings:
             click.echo(f"xdg-filter: warning: {warning}", err=True)
     if as_json:
         click.echo(json.dumps(report.to_json(), indent=2))
     if report.mapping_error:
         fail(MappingError(report.mapping_error))
+
+
+def sweep_handler(options: FilterOptions, make, *, quiet: bool, as_json: bool) -> None:
+    scorer_name, rows = sweep(options, make)
+    if not quiet:
+        click.echo(
+            f"xdg-filter: {options.database} ({scorer_name}): what each threshold would remove",
+            err=True,
+        )
+        click.echo(format_sweep_table(rows), err=True)
+    if as_json:
+        payload = {
+            "database": str(options.database),
+            "scorer": scorer_name,
+            "min_inliers": options.min_inliers,
+            "sweep": [r.to_json() for r in rows],
+        }
+        click.echo(json.dumps(payload, indent=2))
+
+
+def shard_handler(options, scorer_name, scorer_options, text: str, *, quiet: bool) -> None:
+    shard = ShardSpec.parse(text)
+    scorer = make_scorer(scorer_name, scorer_options)
+    count = score_shard(options, scorer, shard, options.scores_out)
+    if not quiet:
+        click.echo(
+            f"xdg-filter: shard {text}: {count} pairs scored into {options.scores_out}", err=True
+        )
 
 
 def undo_handler(database: Path, kw: dict, *, quiet: bool, as_json: bool) -> None:

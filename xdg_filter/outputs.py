@@ -56,6 +56,8 @@ def protected_files(
             protected.setdefault(os.path.realpath(side), f"{what}{name and ' ' + name}")
 
     add(database, "the database")
+    # SQLite keeps -wal/-shm/-journal beside the file a symlinked database points at.
+    add(Path(os.path.realpath(database)), "the database")
     add(undo_log_path(database), "the undo log")
     protected.setdefault(os.path.realpath(lock_path(database)), "the undo lock file")
     add(default_score_store(database), "the score store")

@@ -32,6 +32,7 @@ from xdg_filter.colmap.mapping import (
     database_tables,
     run_mapping,
 )
+from xdg_filter.defaults import DEFAULT_LOCK_TIMEOUT, DEFAULT_MIN_INLIERS, DEFAULT_THRESHOLD
 from xdg_filter.errors import ImageError, Interrupted, MappingError, ScoresError, UsageError
 from xdg_filter.faults import pause_point
 from xdg_filter.graph import Components, connected_components, splits
@@ -39,10 +40,6 @@ from xdg_filter.outputs import PICTURE_SUFFIXES, Output, check_outputs, protecte
 from xdg_filter.report import Report
 from xdg_filter.scorers.base import PairScores, Scorer, ScoringInputs
 from xdg_filter.scorers.file import check_tsv_safe, format_scores
-
-DEFAULT_THRESHOLD = 0.8
-DEFAULT_MIN_INLIERS = 15  # IncrementalPipelineOptions.min_num_matches
-DEFAULT_LOCK_TIMEOUT = 5.0  # seconds to wait for another process's write lock
 
 ScorerOrFactory = Scorer | Callable[[], Scorer]
 

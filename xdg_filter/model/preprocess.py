@@ -22,9 +22,9 @@ import numpy as np
 import torch
 from PIL import Image, ImageOps
 
+from xdg_filter.defaults import DEFAULT_RESOLUTION
 from xdg_filter.errors import ImageError
 
-DEFAULT_RESOLUTION = 560  # the released inference config: 560 x 560 = 40 x 40 patches
 PATCH_SIZE = 14
 
 

@@ -6,6 +6,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from xdg_filter.defaults import DEFAULT_RESOLUTION
 from xdg_filter.errors import ScoresError
 from xdg_filter.scorers.base import PairScores, Scorer, ScoringInputs
 from xdg_filter.scorers.file import FileScorer
@@ -21,7 +22,7 @@ class ScorerOptions:
     weights: Path | None = None
     device: str = "auto"
     batch_size: int | None = None
-    resolution: int = 560
+    resolution: int = DEFAULT_RESOLUTION
     skip_unreadable: bool = False
     dtype: str = "auto"
     # The fast engine (xdg_filter/engine): prefix-cache bound, score store, compile, decoders.
@@ -29,7 +30,7 @@ class ScorerOptions:
     no_score_cache: bool = False
     score_cache: Path | None = None  # None: DATABASE.xdg-scores.sqlite
     compile: bool = False
-    workers: int | None = None  # image decoding threads
+    decode_workers: int | None = None  # image decoding threads
 
 
 def make_scorer(name: str, options: ScorerOptions) -> Scorer:

@@ -60,6 +60,7 @@ from __future__ import annotations
 import numpy as np
 
 from xdg_filter.colmap.database import ColmapDatabase
+from xdg_filter.defaults import DEFAULT_THRESHOLD
 from xdg_filter.scorers.base import PairScores, ScoringInputs
 from xdg_filter.scorers.cues import (
     consistent_inliers,
@@ -73,7 +74,7 @@ from xdg_filter.scorers.cues import (
 )
 from xdg_filter.scorers.tracks import build_tracks, read_match_graph
 
-KEEP_THRESHOLD = 0.8  # the pipeline's default tau: p(agreement) lands exactly on it
+KEEP_THRESHOLD = DEFAULT_THRESHOLD  # p(agreement) lands exactly on the pipeline's tau
 
 
 def agreement_to_p(cosine: np.ndarray, agreement: float) -> np.ndarray:

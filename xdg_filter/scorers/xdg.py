@@ -99,7 +99,7 @@ class XDGScorer:
             cache_mem=options.cache_mem,
             score_cache=False if options.no_score_cache else options.score_cache or True,
             compile=options.compile,
-            workers=options.workers or 4,
+            workers=options.decode_workers or 4,
         )
 
     @property

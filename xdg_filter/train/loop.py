@@ -27,6 +27,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from xdg_filter.defaults import DEFAULT_THRESHOLD
 from xdg_filter.evaluate import evaluate_pairs
 from xdg_filter.model.xdg import MATCH_CLASS, XDGClassifier, resolve_device
 from xdg_filter.train import distributed
@@ -49,7 +50,7 @@ from xdg_filter.train.state import (
 
 LOG_FILE = "log.jsonl"
 
-VALIDATION_TAU = 0.8  # only for the logged confusion counts: the filter's default threshold
+VALIDATION_TAU = DEFAULT_THRESHOLD  # only for the logged confusion counts
 
 
 def check_validation_labels(pairs: Sequence[TrainingPair]) -> None:

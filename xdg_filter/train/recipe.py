@@ -19,8 +19,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from xdg_filter.defaults import DEFAULT_RESOLUTION
+
 PATCH_SIZE = 14
-REFERENCE_RESOLUTION = 560  # the size the recipe's resolution list is written for
+REFERENCE_RESOLUTION = DEFAULT_RESOLUTION  # the size the recipe's resolution list is for
 # (width, height), as the reference's MultiResolutionBatchSampler lists them (§3.2 "multi-
 # resolution batches"); the transposes are added by ``training_sizes``.
 REFERENCE_SIZES = ((560, 560), (560, 420), (560, 364), (560, 322))

@@ -1,0 +1,101 @@
+"""Click options that more than one command takes, each declared once.
+
+An option's parameter name is the field name of the dataclass it fills (``FilterOptions``,
+``ScorerOptions``), so :func:`fill` builds the dataclass from click's keyword arguments with no
+hand copy. Each factory takes overrides (a command-specific help text, another default).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import click
+
+from xdg_filter.defaults import DEFAULT_MIN_INLIERS, DEFAULT_RESOLUTION, DEFAULT_THRESHOLD
+from xdg_filter.scorers import SCORER_NAMES
+
+PATH = click.Path(path_type=Path)
+
+
+def shared(*declarations, **attributes):
+    def option(**overrides):
+        return click.option(*declarations, **{**attributes, **overrides})
+
+    return option
+
+
+images_option = shared(
+    "--images",
+    type=PATH,
+    help="The image folder of the database (COLMAP's --image_path); the XDG scorer reads the images.",
+)
+scorer_option = shared(
+    "--scorer",
+    type=click.Choice(SCORER_NAMES),
+    default="auto",
+    show_default=True,
+    help="auto: --scores files when given, else XDG when its weights are found, else the weight-free geometric scorer (reads only the database).",
+)
+threshold_option = shared(
+    "--threshold",
+    "-t",
+    type=click.FloatRange(0, 1),
+    default=DEFAULT_THRESHOLD,
+    show_default=True,
+    help="Remove a pair iff p(match) < THRESHOLD. Higher removes more.",
+)
+min_inliers_option = shared(
+    "--min-inliers",
+    type=click.IntRange(1),
+    default=DEFAULT_MIN_INLIERS,
+    show_default=True,
+    help="Pairs with fewer verified inliers are counted, left untouched and never scored (the mapper's min_num_matches).",
+)
+weights_option = shared(
+    "--weights",
+    type=PATH,
+    help="XDG checkpoint (xdg.pth). Default: $XDG_FILTER_WEIGHTS, then ~/.cache/xdg-filter/xdg.pth.",
+)
+device_option = shared(
+    "--device", default="auto", show_default=True, help="Device: auto, cpu, cuda, cuda:N."
+)
+batch_size_option = shared(
+    "--batch-size", type=click.IntRange(1), help="XDG pairs per forward pass (default: automatic)."
+)
+resolution_option = shared(
+    "--resolution",
+    type=click.IntRange(14),
+    default=DEFAULT_RESOLUTION,
+    show_default=True,
+    help="XDG input size (square, a multiple of 14).",
+)
+dtype_option = shared(
+    "--dtype",
+    type=click.Choice(["auto", "fp32", "bf16", "fp16"]),
+    default="auto",
+    show_default=True,
+    help="XDG compute precision (auto: bf16 on CUDA, fp16 before Ampere, fp32 on CPU).",
+)
+json_option = shared("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
+
+
+def xdg_model_options(function):
+    """The options that choose and run the XDG model (filter and evaluate pairs)."""
+    for option in reversed(
+        [
+            weights_option(),
+            device_option(),
+            batch_size_option(),
+            resolution_option(),
+            dtype_option(),
+        ]
+    ):
+        function = option(function)
+    return function
+
+
+def fill(cls, kw: dict, **extra):
+    """``cls(**...)`` from the click keyword arguments whose names are ``cls``'s fields."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{k: v for k, v in kw.items() if k in names}, **extra)

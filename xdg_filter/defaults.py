@@ -1,0 +1,8 @@
+"""The defaults every command and module shares, each in one place (no torch, no COLMAP)."""
+
+from __future__ import annotations
+
+DEFAULT_THRESHOLD = 0.8  # tau: a pair is removed iff p(match) < tau (the paper's setting)
+DEFAULT_MIN_INLIERS = 15  # IncrementalPipelineOptions.min_num_matches: the mapper ignores fewer
+DEFAULT_LOCK_TIMEOUT = 5.0  # seconds to wait for another process's write lock
+DEFAULT_RESOLUTION = 560  # the released XDG inference config: 560 x 560 = 40 x 40 patches
