@@ -19,8 +19,8 @@ from xdg_filter.graph import connected_components
 WHITE, BLACK, GREY = (255, 255, 255), (0, 0, 0), (150, 150, 150)
 RED, GREEN, BLUE = (40, 40, 220), (60, 160, 60), (200, 110, 30)  # BGR
 FONT = cv2.FONT_HERSHEY_SIMPLEX
-_REMOVED_ATTRACTION = 0.1  # removed pairs pull weakly: the split stays visible, sides stay near
 _EXACT_REPULSION = 400  # nodes up to which the layout computes every pairwise repulsion
+_STRESS_NODES = 1000  # up to here a component is laid out by stress (O(N^2) memory, ~1 s)
 
 
 def _write(image: np.ndarray, path: str | Path | None) -> np.ndarray:
@@ -46,15 +46,66 @@ def _palette(count: int) -> list[tuple[int, int, int]]:
 # --- the match graph -----------------------------------------------------------------------
 
 
-def graph_layout(num_nodes: int, edges: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Deterministic layout of one graph: spectral start, then Fruchterman-Reingold steps.
+def hop_distances(num_nodes: int, edges: np.ndarray) -> np.ndarray:
+    """(N, N) shortest-path lengths in hops (inf where unreachable), breadth-first in bulk:
+    one (N, N) matrix product per hop."""
+    adjacency = np.zeros((num_nodes, num_nodes), np.float32)
+    adjacency[edges[:, 0], edges[:, 1]] = adjacency[edges[:, 1], edges[:, 0]] = 1
+    distance = np.full((num_nodes, num_nodes), np.inf)
+    np.fill_diagonal(distance, 0)
+    reached = np.eye(num_nodes, dtype=bool)
+    frontier, hop = reached.copy(), 0
+    while frontier.any():
+        hop += 1
+        frontier = ((frontier.astype(np.float32) @ adjacency) > 0) & ~reached
+        distance[frontier] = hop
+        reached |= frontier
+    return distance
 
-    ``edges`` (E, 2) node indices, ``weights`` (E,) attraction factors. Returns (N, 2) in [0, 1].
-    The spectral start (Laplacian eigenvectors 2 and 3) untangles rings and chains that a
-    random start leaves crossed; a weak pull to the centre keeps loose pieces on the canvas.
+
+def stress_layout(distance: np.ndarray, iterations: int = 150) -> np.ndarray:
+    """Positions whose distances match ``distance`` (stress majorization, weights 1/d^2).
+
+    Classical MDS gives the start; the localized majorization updates of Gansner et al. (2004,
+    "Graph drawing by stress majorization", eq. 6) refine it. A chain of photos taken along a
+    street comes out as a line, a ring as a ring: what hop distances say, not what forces do.
+    """
+    n = len(distance)
+    d = distance.copy()
+    d[~np.isfinite(d)] = np.nanmax(np.where(np.isfinite(d), d, np.nan)) + 1
+    centred = -0.5 * (d**2 - (d**2).mean(axis=0) - (d**2).mean(axis=1)[:, None] + (d**2).mean())
+    values, vectors = np.linalg.eigh(centred)
+    position = vectors[:, -2:][:, ::-1] * np.sqrt(np.maximum(values[-2:][::-1], 1e-9))
+    position += np.random.default_rng(0).normal(0, 1e-3, position.shape)  # split equal rows
+    weight = np.zeros_like(d)
+    off = ~np.eye(n, dtype=bool)
+    weight[off] = 1.0 / d[off] ** 2
+    total = weight.sum(axis=1, keepdims=True)
+    for _ in range(iterations):
+        delta = position[:, None, :] - position[None, :, :]
+        length = np.maximum(np.linalg.norm(delta, axis=2), 1e-9)
+        pull = weight * d / length
+        position = (weight @ position + (pull[:, :, None] * delta).sum(axis=1)) / total
+    return position
+
+
+def graph_layout(num_nodes: int, edges: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Deterministic layout of one connected graph; returns (N, 2) in [0, 1], aspect kept.
+
+    Up to _STRESS_NODES nodes: stress majorization on hop distances (:func:`stress_layout`),
+    its longer axis horizontal. Larger graphs: a spectral start, then Fruchterman-Reingold
+    steps; ``weights`` (E,) are their attraction factors.
     """
     if num_nodes <= 1:
         return np.full((num_nodes, 2), 0.5)
+    if len(edges) and num_nodes <= _STRESS_NODES:
+        position = stress_layout(hop_distances(num_nodes, edges))
+        position -= position.mean(axis=0)
+        _, _, axes = np.linalg.svd(position, full_matrices=False)
+        position = position @ axes.T
+        low, high = position.min(axis=0), position.max(axis=0)
+        span = max(float((high - low).max()), 1e-9)
+        return (position - low) / span + (1 - (high - low) / span) / 2
     position = np.random.default_rng(0).uniform(-0.5, 0.5, size=(num_nodes, 2))
     if len(edges) and 3 <= num_nodes <= 1500:  # a dense eigendecomposition: about 1 s at 1500
         adjacency = np.zeros((num_nodes, num_nodes))
@@ -127,6 +178,65 @@ def _as_index_pairs(pairs: ArrayLike, index: dict[int, int], what: str) -> np.nd
         raise EvaluationError(f"a {what} pair names image id {err}, not in image_ids") from None
 
 
+def _component_layout(ids, index, components, kept: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """Each component after filtering laid out from its kept pairs alone, in a cell of area
+    ~ its size; removed pairs between components then show as red bridges between cells."""
+    sizes = components.sizes
+    if len(sizes) == 1:  # one component: the whole box, not a square in it
+        unit = graph_layout(len(ids), kept, np.ones(len(kept)))
+        return 0.06 * box + unit * 0.88 * box
+    cells = _shelf_pack(sizes, box[0] / box[1])
+    scale = (box / np.maximum((cells[:, :2] + cells[:, 2:3]).max(axis=0), 1e-9)).min()
+    component = np.empty(len(ids), np.int64)
+    local = np.empty(len(ids), np.int64)  # a node's index inside its component
+    for c, members in enumerate(components.members):
+        nodes = [index[i] for i in members]
+        component[nodes], local[nodes] = c, np.arange(len(nodes))
+    # Kept pairs grouped by their component (both ends lie in one, by definition).
+    edge_component = component[kept[:, 0]]
+    by_component = np.argsort(edge_component, kind="stable")
+    bounds = np.searchsorted(edge_component[by_component], np.arange(len(sizes) + 1))
+    xy = np.zeros((len(ids), 2))
+    for c, (members, (x, y, side)) in enumerate(zip(components.members, cells, strict=True)):
+        nodes = np.array([index[i] for i in members])
+        inside = by_component[bounds[c] : bounds[c + 1]]
+        unit = graph_layout(len(nodes), local[kept[inside]], np.ones(len(inside)))
+        pad = 0.15 * side if len(nodes) > 1 else 0.5 * side
+        xy[nodes] = (np.array([x, y]) + pad + unit * (side - 2 * pad)) * scale
+    used = (cells[:, :2] + cells[:, 2:3]).max(axis=0) * scale
+    return xy + (box - used) / 2
+
+
+def _arc(a: np.ndarray, b: np.ndarray, bulge: float = 0.25, points: int = 24) -> np.ndarray:
+    """A quadratic curve from ``a`` to ``b`` bowing upwards by ``bulge`` times its length."""
+    a, b = a.astype(np.float64), b.astype(np.float64)
+    normal = np.array([b[1] - a[1], a[0] - b[0]])
+    if normal[1] > 0:
+        normal = -normal
+    control = (a + b) / 2 + bulge * normal
+    t = np.linspace(0, 1, points)[:, None]
+    curve = (1 - t) ** 2 * a + 2 * (1 - t) * t * control + t**2 * b
+    return np.rint(curve).astype(np.int32)
+
+
+def _placed_layout(ids, positions: Mapping[int, ArrayLike], box: np.ndarray) -> np.ndarray:
+    """Nodes at ``positions`` (aspect kept, centred); the others in a row along the bottom."""
+    placed = [k for k, i in enumerate(ids) if i in positions]
+    others = [k for k, i in enumerate(ids) if i not in positions]
+    row = 50.0 if others else 0.0
+    xy = np.zeros((len(ids), 2))
+    if placed:
+        given = np.array([np.asarray(positions[ids[k]], np.float64)[:2] for k in placed])
+        low, span = given.min(axis=0), np.maximum(np.ptp(given, axis=0), 1e-9)
+        area = box - [40, 40 + row]
+        scale = (area / span).min()
+        xy[placed] = (given - low) * scale + 20 + (area - span * scale) / 2
+    if others:
+        xy[others, 0] = np.linspace(20, box[0] - 20, len(others) + 2)[1:-1]
+        xy[others, 1] = box[1] - row / 2
+    return xy
+
+
 def draw_match_graph(
     image_ids: ArrayLike,
     kept_pairs: ArrayLike,
@@ -135,12 +245,18 @@ def draw_match_graph(
     *,
     names: Mapping[int, str] | None = None,
     size: tuple[int, int] = (1280, 960),
+    positions: Mapping[int, ArrayLike] | None = None,
 ) -> np.ndarray:
     """Draw the match graph: images as nodes, kept pairs grey, removed pairs red.
 
-    Nodes are laid out from the graph itself, one connected component after filtering (kept
-    pairs only) at a time, largest first, and coloured by that component; isolated images are
-    white. ``names`` (image id -> name) labels the nodes when there are at most 60.
+    Nodes are laid out from what is trusted, never from the removed pairs: by default from the
+    kept pairs, one connected component after filtering at a time, largest first; with
+    ``positions`` (image id -> (x, y), e.g. camera centres of a mapped model seen from above)
+    at those places, the images without one in a row below. A capture path then looks like a
+    path and a removed pair like a chord across it. (Laid out from every pair, the street's 98
+    removed pairs pulled its 19 photos into one knot.) Nodes are coloured by their component
+    after filtering; isolated images are white. ``names`` (image id -> name) labels the nodes
+    when there are at most 60.
     """
     ids = [int(i) for i in np.asarray(image_ids, dtype=np.int64).ravel()]
     if not ids:
@@ -156,45 +272,33 @@ def draw_match_graph(
     colours = _palette(multi)
     node_colour = [WHITE] * len(ids)
 
-    # Each component after filtering is laid out on its own (kept pairs, and removed pairs
-    # inside it, pulling weakly) in a cell of area ~ its size; removed pairs between
-    # components then show as red bridges between the cells.
+    for c, members in enumerate(components.members[:multi]):
+        for i in members:
+            node_colour[index[i]] = colours[c]
     box = np.array([width - 2 * margin, height - legend_height - 2 * margin], np.float64)
-    cells = _shelf_pack(sizes, box[0] / box[1])
-    scale = (box / np.maximum((cells[:, :2] + cells[:, 2:3]).max(axis=0), 1e-9)).min()
-    edges = np.concatenate([kept, removed])
-    weights = np.r_[np.ones(len(kept)), np.full(len(removed), _REMOVED_ATTRACTION)]
-    component = np.empty(len(ids), np.int64)
-    local = np.empty(len(ids), np.int64)  # a node's index inside its component
-    for c, members in enumerate(components.members):
-        nodes = [index[i] for i in members]
-        component[nodes], local[nodes] = c, np.arange(len(nodes))
-    # Edges grouped by the component holding both ends (-1: between components).
-    edge_component = np.where(
-        component[edges[:, 0]] == component[edges[:, 1]], component[edges[:, 0]], -1
-    )
-    by_component = np.argsort(edge_component, kind="stable")
-    bounds = np.searchsorted(edge_component[by_component], np.arange(len(sizes) + 1))
-    xy = np.zeros((len(ids), 2))
-    for c, (members, (x, y, side)) in enumerate(zip(components.members, cells, strict=True)):
-        nodes = np.array([index[i] for i in members])
-        inside = by_component[bounds[c] : bounds[c + 1]]
-        unit = graph_layout(len(nodes), local[edges[inside]], weights[inside])
-        pad = 0.15 * side if len(nodes) > 1 else 0.5 * side
-        xy[nodes] = (np.array([x, y]) + pad + unit * (side - 2 * pad)) * scale
-        if c < multi:
-            for k in nodes:
-                node_colour[k] = colours[c]
-    used = (cells[:, :2] + cells[:, 2:3]).max(axis=0) * scale
-    xy = np.rint(xy + [margin, legend_height + margin] + (box - used) / 2).astype(np.int32)
+    if positions is None:
+        xy = _component_layout(ids, index, components, kept, box)
+    else:
+        xy = _placed_layout(ids, positions, box)
+    xy = np.rint(xy + [margin, legend_height + margin]).astype(np.int32)
 
     image = np.full((height, width, 3), 255, np.uint8)
     for a, b in kept.tolist():
         cv2.line(image, tuple(xy[a]), tuple(xy[b]), GREY, 1, cv2.LINE_AA)
+    if len(removed):
+        # Arcs, not straight lines: a removed pair between far-apart places of the layout
+        # becomes a tall arc, and arcs do not hide the kept pairs along a path. Blended, so
+        # their density shows.
+        overlay = image.copy()
+        thickness = 2 if len(removed) <= 200 else 1
+        curves = [_arc(xy[a], xy[b]) for a, b in removed.tolist()]
+        cv2.polylines(overlay, curves, False, RED, thickness, cv2.LINE_AA)
+        image = cv2.addWeighted(overlay, 0.65, image, 0.35, 0)
     radius = 7 if len(ids) <= 200 else 4
     for k, (x, y) in enumerate(xy.tolist()):
         cv2.circle(image, (x, y), radius, node_colour[k], -1, cv2.LINE_AA)
         cv2.circle(image, (x, y), radius, BLACK, 1, cv2.LINE_AA)
+    for k, (x, y) in enumerate(xy.tolist()):
         if names is not None and len(ids) <= 60:
             name = names.get(ids[k], str(ids[k]))
             (text_width, _), _ = cv2.getTextSize(name, FONT, 0.35, 1)
@@ -204,10 +308,6 @@ def draw_match_graph(
                 else x - radius - 2 - text_width
             )
             _text(image, name, (left, y - radius), 0.35)
-
-    thickness = 2 if len(removed) <= 200 else 1  # thick red on a big removal hides the graph
-    for a, b in removed.tolist():  # on top of the nodes: the removed pairs are the news
-        cv2.line(image, tuple(xy[a]), tuple(xy[b]), RED, thickness, cv2.LINE_AA)
 
     largest = ", ".join(str(s) for s in sizes[:6]) + (", ..." if len(sizes) > 6 else "")
     counts = f"{len(ids)} images   {len(kept)} kept pairs   "

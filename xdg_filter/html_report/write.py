@@ -1,0 +1,530 @@
+"""``write_report(report, images, out_dir)``: the run's decisions as an offline HTML page.
+
+``out_dir/index.html`` links only files inside ``out_dir`` by relative paths (pictures in
+``pairs/``, ``thumbs/``, the graphs and models beside the page), loads nothing from the
+network and runs no script: it opens from a file:// URL in any browser, and the folder can be
+copied or zipped as a whole.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from xdg_filter.colmap.database import CandidatePair
+from xdg_filter.colmap.edit import undo_log_path
+from xdg_filter.colmap.mapping import MappingResult
+from xdg_filter.evaluate.sweep import DEFAULT_TAUS, SweepRow, sweep_thresholds
+from xdg_filter.html_report import page
+from xdg_filter.html_report.pictures import (
+    Thumbnails,
+    draw_model_top_down,
+    draw_pair,
+    read_model,
+    write_jpeg,
+)
+from xdg_filter.html_report.sources import Keypoints, PreEditGeometries, camera_sizes
+from xdg_filter.report import Report, fmt_mapping, fmt_sizes
+
+MAX_PICTURED = 500  # removed pairs drawn; past it an even sample over p is drawn
+PAGE_SIZE = 60  # pictured pairs per page
+NEAR_TAU = 24  # kept pairs closest to tau, drawn
+MAX_LISTED = 20000  # rows of the plain list of removed pairs (report.json has them all)
+MARKER = ".xdg-filter-report"  # marks a folder this writer owns (it may be rewritten)
+
+
+@dataclass
+class Written:
+    """What one call wrote, for the benchmark and the tests."""
+
+    index: Path
+    pictured: int = 0
+    pages: int = 0
+    thumbnails_made: int = 0
+    thumbnails_reused: int = 0
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def report_dir_problem(
+    out_dir: Path,
+    database: Path,
+    images: Path | None = None,
+    protected: Sequence[Path] = (),
+) -> str | None:
+    """Why ``out_dir`` must not receive a report, or None when it may.
+
+    Refused: the database, its -wal / -shm / -journal, the undo log, the score store (and any
+    path in ``protected``, e.g. a custom --score-cache) or a folder holding one of them; the
+    image folder or a folder inside it (thumbnails would become images); an existing file; a
+    non-empty folder that is not an earlier report. Call it before any work.
+    """
+    from xdg_filter.engine.score_store import store_path_for
+
+    out = Path(out_dir).resolve()
+    database = Path(database)
+    side = [database.with_name(database.name + s) for s in ("", "-wal", "-shm", "-journal")]
+    guarded = [*side, undo_log_path(database), store_path_for(database), *map(Path, protected)]
+    for path in guarded:
+        target = path.resolve()
+        if out == target or out in target.parents:
+            return f"--report {out_dir}: that is (or holds) {path}; choose a new folder"
+    if images is not None:
+        folder = Path(images).resolve()
+        if out == folder or folder in out.parents:
+            return (
+                f"--report {out_dir}: inside the image folder {images}; the thumbnails would "
+                "become images of the scene. Choose a folder outside it"
+            )
+    if out.exists() and not out.is_dir():
+        return f"--report {out_dir}: exists and is not a folder"
+    if out.is_dir() and any(out.iterdir()) and not (out / MARKER).exists():
+        return (
+            f"--report {out_dir}: the folder is not empty and holds no earlier xdg-filter "
+            "report; choose an empty or new folder"
+        )
+    return None
+
+
+def write_report(
+    report: Report,
+    images: Path | None,
+    out_dir: Path,
+    *,
+    sweep_rows: Sequence[SweepRow] | None = None,
+    notes: Sequence[str] = (),
+    max_pictured: int = MAX_PICTURED,
+) -> Written:
+    """Write ``out_dir/index.html`` and its pictures for ``report``; returns what it wrote.
+
+    ``report``: a finished :class:`~xdg_filter.report.Report` (after the edit and mapping).
+    The removed pairs' inliers are read from the undo log when the run edited the database,
+    else from the database, read-only. ``sweep_rows``: a tau sweep already computed (else it
+    is computed from ``report.p_match``). ``notes``: what the caller could not recover, shown
+    at the top. Call :func:`report_dir_problem` before the run.
+    """
+    out_dir = Path(out_dir)
+    clock = time.perf_counter()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / MARKER).write_text("written by xdg-filter; safe to delete\n", encoding="utf-8")
+    shutil.rmtree(out_dir / "pairs", ignore_errors=True)  # no stale picture survives
+    (out_dir / "pairs").mkdir()
+    written = Written(out_dir / "index.html")
+    notes = list(notes)
+
+    removed = sorted(report.removed, key=lambda c: (report.p_match[c.pair_id], c.pair_id))
+    pictured = removed
+    if len(removed) > max_pictured:
+        pick = np.unique(np.linspace(0, len(removed) - 1, max_pictured).round().astype(int))
+        pictured = [removed[k] for k in pick]
+        notes.append(
+            f"{len(removed)} pairs were removed: {len(pictured)} of them are drawn, evenly "
+            f"spaced in p(match) from lowest to highest; all are in the list of removed pairs "
+            f"and in report.json"
+        )
+    near = near_tau_pairs(report)
+    geometries = PreEditGeometries(
+        report.database,
+        None if report.edit is None else report.edit.undo_log,
+        None if report.edit is None else report.edit.run_id,
+    )
+    evidence: dict[int, str] = {}
+    if report.scorer == "geometric":
+        from xdg_filter.html_report.evidence import geometric_evidence
+
+        evidence = geometric_evidence(geometries, report.listing.candidates)
+    written.seconds["read"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    thumbs = Thumbnails(images, out_dir / "thumbs")
+    cards = draw_pairs(report, [*pictured, *near], geometries, thumbs, out_dir, evidence)
+    removed_cards, near_cards = cards[: len(pictured)], cards[len(pictured) :]
+    written.pictured = len(cards)
+    written.thumbnails_made, written.thumbnails_reused = thumbs.made, thumbs.reused
+    written.seconds["pairs"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    graphs = draw_graphs(report, out_dir)
+    models = draw_models(report, out_dir)
+    written.seconds["graphs"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    if sweep_rows is None:
+        sweep_rows = compute_sweep(report)
+    (out_dir / "report.json").write_text(json.dumps(report.to_json(), indent=2), encoding="utf-8")
+    pages = [f"removed-{k + 1}.html" for k in range(max(1, -(-len(removed_cards) // PAGE_SIZE)))]
+    pages[0] = "index.html"
+    body = page_top(report, notes, graphs, models, sweep_rows, len(removed))
+    first = removed_cards[:PAGE_SIZE]
+    body += page.section(
+        "removed",
+        f"Removed pairs ({len(removed)}), lowest p(match) first",
+        removed_intro(report, len(removed), len(removed_cards))
+        + page.pager(pages, 0)
+        + page.pair_cards(first, report.threshold)
+        + page.pager(pages, 0),
+    )
+    body += page.section(
+        "near",
+        f"Kept pairs closest to \u03c4 ({len(near_cards)})",
+        "<p>The kept pairs with the lowest p(match) \u2265 \u03c4: the decisions a slightly "
+        "higher \u03c4 would change.</p>"
+        + (page.pair_cards(near_cards, report.threshold) if near_cards else "<p>None.</p>"),
+    )
+    body += footer(report)
+    title, subtitle = titles(report)
+    toc = [
+        ("#summary", "summary"),
+        ("#graph", "match graph"),
+        ("#scores", "p(match) and \u03c4"),
+        *([("#models", "models")] if models else []),
+        ("#removed", "removed pairs"),
+        ("#near", "kept near \u03c4"),
+        ("removed-list.html", "list of removed pairs"),
+    ]
+    written.index.write_text(page.document(title, subtitle, body, toc), encoding="utf-8")
+    for k in range(1, len(pages)):
+        chunk = removed_cards[k * PAGE_SIZE : (k + 1) * PAGE_SIZE]
+        body = (
+            '<p><a href="index.html">&larr; back to the summary</a></p>'
+            + page.pager(pages, k)
+            + page.pair_cards(chunk, report.threshold)
+            + page.pager(pages, k)
+        )
+        sub = (
+            f"{subtitle} \u2014 removed pairs {k * PAGE_SIZE + 1}\u2013{k * PAGE_SIZE + len(chunk)}"
+        )
+        (out_dir / pages[k]).write_text(page.document(title, sub, body), encoding="utf-8")
+    for stale in out_dir.glob("removed-*.html"):
+        if stale.name not in pages and stale.name != "removed-list.html":
+            stale.unlink()
+    write_removed_list(report, removed, out_dir / "removed-list.html")
+    written.pages = len(pages)
+    written.seconds["html"] = time.perf_counter() - clock
+    return written
+
+
+def near_tau_pairs(report: Report, count: int = NEAR_TAU) -> list[CandidatePair]:
+    removed = {c.pair_id for c in report.removed}
+    kept = [
+        c
+        for c in report.listing.candidates
+        if c.pair_id not in removed and c.pair_id in report.p_match
+    ]
+    kept.sort(key=lambda c: (report.p_match[c.pair_id], c.pair_id))
+    return kept[:count]
+
+
+def draw_pairs(report, pairs, geometries, thumbs, out_dir, evidence) -> list[page.PairCard]:
+    sizes = camera_sizes(report.database)
+    matches = geometries.inlier_matches(c.pair_id for c in pairs)
+    removed = {c.pair_id for c in report.removed}
+    cards = []
+    with Keypoints(report.database) as keypoints:
+        for c in pairs:
+            t1, t2 = thumbs[c.name1], thumbs[c.name2]
+            size1 = sizes.get(c.image_id1, (640, 480))
+            size2 = sizes.get(c.image_id2, (640, 480))
+            inliers = matches.get(c.pair_id, np.zeros((0, 2), np.uint32))
+            picture = draw_pair(
+                t1, t2, size1, size2, keypoints[c.image_id1], keypoints[c.image_id2], inliers
+            )
+            name = f"pairs/{c.pair_id}.jpg"
+            write_jpeg(out_dir / name, picture)
+            problems = sorted({t.problem for t in (t1, t2) if t.problem})
+            if not len(inliers):
+                problems.append("no stored inliers to draw")
+            cards.append(
+                page.PairCard(
+                    name,
+                    picture.shape[1],
+                    picture.shape[0],
+                    c.name1,
+                    c.name2,
+                    report.p_match.get(c.pair_id),
+                    c.pair_id in removed,
+                    c.num_inliers,
+                    c.pair_id,
+                    evidence.get(c.pair_id, ""),
+                    "; ".join(problems),
+                )
+            )
+    return cards
+
+
+def draw_graphs(report: Report, out_dir: Path) -> list[tuple[str, str]]:
+    from xdg_filter.evaluate.plots import draw_match_graph
+
+    removed = {p.pair_id for p in report.removed}
+    kept = [
+        (c.image_id1, c.image_id2) for c in report.listing.candidates if c.pair_id not in removed
+    ]
+    cut = [(c.image_id1, c.image_id2) for c in report.listing.candidates if c.pair_id in removed]
+    ids = sorted(report.image_names)
+    draw_match_graph(ids, kept, cut, out_dir / "graph-before.png", names=report.image_names)
+    draw_match_graph(ids, kept, [], out_dir / "graph-after.png", names=report.image_names)
+    verb = "would remove" if report.dry_run else "removed"
+    return [
+        (
+            "graph-before.png",
+            f"Before: all {len(report.listing.candidates)} candidate pairs; red: the {len(cut)} "
+            f"the filter {verb}. Nodes are laid out from the kept pairs only, so removed pairs "
+            "show as chords across the structure.",
+        ),
+        (
+            "graph-after.png",
+            f"After: the {len(kept)} kept pairs; components {fmt_sizes(report.components_after)}.",
+        ),
+    ]
+
+
+def draw_models(report: Report, out_dir: Path) -> list[tuple[str, MappingResult, list]]:
+    """Per mapping (unfiltered first, then filtered): a top-down picture of each model."""
+    order = {name: k for k, name in enumerate(sorted(report.image_names.values()))}
+    shown = []
+    for label, mapping in (("unfiltered", report.mapping_unfiltered), ("filtered", report.mapping)):
+        if mapping is None:
+            continue
+        pictures = []
+        for k, model in enumerate(mapping.models[:6]):
+            name = f"model-{label}-{k}.png"
+            try:
+                view = read_model(model.path)
+            except Exception as err:  # a model folder moved or unreadable: say so, go on
+                pictures.append((None, f"model {k}: cannot read {model.path} ({err})"))
+                continue
+            import cv2
+
+            title = f"{label} model {k}: {model.registered} images, {model.points} points"
+            cv2.imwrite(str(out_dir / name), draw_model_top_down(view, order, title=title))
+            pictures.append((name, f"{title} (from above; cameras coloured by file-name order)"))
+        shown.append((label, mapping, pictures))
+    return shown
+
+
+def compute_sweep(report: Report) -> list[SweepRow] | None:
+    scored = [c for c in report.listing.candidates if c.pair_id in report.p_match]
+    missing = [c for c in report.listing.candidates if c.pair_id not in report.p_match]
+    if any(c.pair_id not in report.unscored for c in missing):
+        return None  # kept pairs whose scores were not recovered: a sweep would be wrong
+    taus = sorted({*DEFAULT_TAUS, report.threshold})
+    return sweep_thresholds(
+        sorted(report.image_names),
+        [(c.image_id1, c.image_id2) for c in scored],
+        [report.p_match[c.pair_id] for c in scored],
+        taus=taus,
+        always_kept=[(c.image_id1, c.image_id2) for c in missing],
+    )
+
+
+def titles(report: Report) -> tuple[str, str]:
+    verb = "would remove" if report.dry_run else "removed"
+    title = f"xdg-filter: {report.database.name}"
+    subtitle = (
+        f"{report.database} \u2014 scorer {report.scorer}, \u03c4 = {report.threshold:g}: "
+        f"{verb} {len(report.removed)} of {len(report.listing.candidates)} candidate pairs"
+        + (" (dry run: the database is unchanged)" if report.dry_run else "")
+    )
+    return title, subtitle
+
+
+def page_top(report, notes, graphs, models, sweep_rows, num_removed) -> str:
+    n = len(report.listing.candidates)
+    verb = "would remove" if report.dry_run else "removed"
+    boxes = [
+        (str(len(report.image_names)), "images", ""),
+        (str(n), f"candidate pairs (\u2265 {report.min_inliers} inliers)", ""),
+        (str(num_removed), f"{verb} (p < {report.threshold:g})", "removed"),
+        (str(report.kept), "kept", ""),
+        (fmt_sizes(report.components_before), "components before", ""),
+        (fmt_sizes(report.components_after), "components after", ""),
+    ]
+    if report.mapping is not None:
+        boxes.append((report.mapping.registered_text, "registered per model (filtered)", ""))
+    if report.mapping_unfiltered is not None:
+        boxes.append((report.mapping_unfiltered.registered_text, "registered (unfiltered)", ""))
+    body = page.cards(boxes)
+    body += page.note(notes, "Read this first")
+    body += page.note(report.warnings, "Warnings", warn=True)
+    if report.mapping_error:
+        body += page.note([report.mapping_error], "The mapper failed", warn=True)
+    body += page.section("summary", "Run summary", page.facts(summary_rows(report)))
+    body += page.section(
+        "graph",
+        "Match graph",
+        '<div class="figures">'
+        + "".join(page.figure(src, text, "graph", 1280, 960) for src, text in graphs)
+        + "</div>",
+    )
+    body += page.section("scores", "p(match) and \u03c4", scores_block(report, sweep_rows))
+    if models:
+        body += page.section("models", "Models", models_block(models))
+    return body
+
+
+def summary_rows(report: Report) -> list[tuple[str, str]]:
+    facts = report.to_json()
+    pairs = facts["pairs"]
+    rows = [
+        ("database", str(report.database)),
+        ("scorer", report.scorer + (f" \u2014 {report.scorer_note}" if report.scorer_note else "")),
+        ("threshold \u03c4", f"{report.threshold:g} (a pair is removed iff p(match) < \u03c4)"),
+        ("candidates", f"{pairs['candidates']} pairs with \u2265 {report.min_inliers} inliers"),
+        ("scored / kept / removed", f"{pairs['scored']} / {pairs['kept']} / {pairs['removed']}"),
+        (
+            "left untouched",
+            f"{pairs['below_min_inliers']} below --min-inliers, "
+            f"{pairs['unverified']} unverified, {pairs['unscored']} unscored",
+        ),
+        (
+            "components",
+            f"before {fmt_sizes(report.components_before)}, after "
+            f"{fmt_sizes(report.components_after)}",
+        ),
+    ]
+    if report.edit is not None:
+        rows.append(
+            (
+                "edit",
+                f"{report.remove_mode}"
+                + (" (matches deleted too)" if report.delete_matches else "")
+                + f", run {report.edit.run_id} in {report.edit.undo_log}; undo: "
+                f"xdg-filter '{report.database}' --undo",
+            )
+        )
+    else:
+        rows.append(
+            ("edit", "none (--dry-run): the database is unchanged" if report.dry_run else "none")
+        )
+    for label, mapping in (("unfiltered", report.mapping_unfiltered), ("mapping", report.mapping)):
+        if mapping is not None:
+            rows.append((label, fmt_mapping(mapping)))
+    if facts["scorer_details"]:
+        rows.append(("scorer details", json.dumps(facts["scorer_details"])))
+    for key, path in report.outputs.items():
+        rows.append((f"wrote {key}", path))
+    if report.timings:
+        rows.append(("timings", ", ".join(f"{k} {v:.2f} s" for k, v in report.timings.items())))
+    rows.append(("JSON", "report.json beside this page: the --json report of this run"))
+    return rows
+
+
+def scores_block(report: Report, sweep_rows) -> str:
+    values = np.array(list(report.p_match.values()), np.float64)
+    removed_ids = {c.pair_id for c in report.removed}
+    is_removed = np.array([k in removed_ids for k in report.p_match], bool)
+    edges = np.linspace(0, 1, 21)
+    removed_counts, _ = np.histogram(values[is_removed], edges)
+    kept_counts, _ = np.histogram(values[~is_removed], edges)
+    text = (
+        f"<p>{len(values)} scored pairs"
+        + (
+            f" ({len(report.listing.candidates) - len(values)} without a score)"
+            if len(values) < len(report.listing.candidates)
+            else ""
+        )
+        + ". Bars stack the removed (red) and kept (grey) pairs of each bin of width 0.05.</p>"
+    )
+    svg = page.histogram_svg(
+        edges.tolist(), removed_counts.tolist(), kept_counts.tolist(), report.threshold
+    )
+    if sweep_rows is None:
+        sweep = "<p>No \u03c4 sweep: the p(match) of the kept pairs is not known.</p>"
+    else:
+        sweep = (
+            "<h3>\u03c4 sweep</h3><p>What each \u03c4 would remove, and the components of the "
+            "graph of kept pairs (no mapping).</p>"
+            + page.table(
+                ["\u03c4", "removed", "kept", "components", "largest components"],
+                [
+                    (
+                        f"{r.tau:g}",
+                        r.removed,
+                        r.kept,
+                        r.num_components,
+                        ", ".join(map(str, r.component_sizes[:6]))
+                        + (", \u2026" if r.num_components > 6 else ""),
+                    )
+                    for r in sweep_rows
+                ],
+                numeric=[True, True, True, True, False],
+                current=[abs(r.tau - report.threshold) < 1e-9 for r in sweep_rows],
+            )
+        )
+    return f'<div class="figures"><div>{text}{svg}</div><div>{sweep}</div></div>'
+
+
+def models_block(models) -> str:
+    out = ['<div class="figures">']
+    for label, mapping, pictures in models:
+        rows = [
+            (k, m.registered, m.points, f"{m.mean_reprojection_error:.3f}", str(m.path))
+            for k, m in enumerate(mapping.models)
+        ]
+        out.append(
+            f"<div><h3>{page.esc(label)} ({page.esc(mapping.mapper)}): "
+            f"{mapping.registered_total} of {mapping.images_total} images registered</h3>"
+            + page.table(
+                ["model", "registered", "points", "MRE px", "path"],
+                rows,
+                numeric=[True, True, True, True, False],
+            )
+            + "".join(
+                page.figure(src, text, width=640, height=480) if src else f"<p>{page.esc(text)}</p>"
+                for src, text in pictures
+            )
+            + "</div>"
+        )
+    out.append("</div>")
+    return "".join(out)
+
+
+def removed_intro(report: Report, total: int, pictured: int) -> str:
+    return (
+        "<p>Each pair shows its two images side by side with its verified inlier matches "
+        f"(up to 150 drawn), coloured by position in the first image. {pictured} of {total} "
+        'drawn; the <a href="removed-list.html">list of removed pairs</a> names them all.</p>'
+    )
+
+
+def write_removed_list(report: Report, removed: list[CandidatePair], path: Path) -> None:
+    rows = [
+        (k + 1, c.name1, c.name2, f"{report.p_match[c.pair_id]:.4f}", c.num_inliers, c.pair_id)
+        for k, c in enumerate(removed[:MAX_LISTED])
+    ]
+    more = (
+        f"<p>The first {MAX_LISTED} of {len(removed)}; report.json lists them all.</p>"
+        if len(removed) > MAX_LISTED
+        else ""
+    )
+    body = (
+        '<p><a href="index.html">&larr; back to the summary</a></p>'
+        + more
+        + page.table(
+            ["#", "image1", "image2", "p(match)", "inliers", "pair_id"],
+            rows,
+            numeric=[True, False, False, True, True, True],
+        )
+    )
+    title, subtitle = titles(report)
+    path.write_text(
+        page.document(title, f"{subtitle} \u2014 every removed pair", body), encoding="utf-8"
+    )
+
+
+def footer(report: Report) -> str:
+    return (
+        "<footer>Written by xdg-filter from the run's report"
+        + (
+            f"; the removed pairs' inliers come from the undo log {page.esc(report.edit.undo_log)}"
+            if report.edit is not None
+            else ""
+        )
+        + ". Everything on this page is in this folder; it loads nothing from the network."
+        + "</footer>"
+    )
