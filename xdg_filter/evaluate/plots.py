@@ -287,13 +287,9 @@ def draw_match_graph(
         cv2.line(image, tuple(xy[a]), tuple(xy[b]), GREY, 1, cv2.LINE_AA)
     if len(removed):
         # Arcs, not straight lines: a removed pair between far-apart places of the layout
-        # becomes a tall arc, and arcs do not hide the kept pairs along a path. A little
-        # transparent, so kept pairs under them still show.
-        overlay = image.copy()
-        thickness = 2 if len(removed) <= 200 else 1
+        # becomes a tall arc, and arcs do not hide the kept pairs along a path.
         curves = [_arc(xy[a], xy[b]) for a, b in removed.tolist()]
-        cv2.polylines(overlay, curves, False, RED, thickness, cv2.LINE_AA)
-        image = cv2.addWeighted(overlay, 0.85, image, 0.15, 0)
+        cv2.polylines(image, curves, False, RED, 2 if len(removed) <= 200 else 1, cv2.LINE_AA)
     radius = 7 if len(ids) <= 200 else 4
     for k, (x, y) in enumerate(xy.tolist()):
         cv2.circle(image, (x, y), radius, node_colour[k], -1, cv2.LINE_AA)
