@@ -12,6 +12,7 @@ from xdg_filter import __version__
 from xdg_filter.cli_common import fail
 from xdg_filter.cli_evaluate import evaluate
 from xdg_filter.cli_extras import demo_command, weights_command
+from xdg_filter.cli_report import report_command
 from xdg_filter.cli_train import train
 from xdg_filter.colmap.edit import RemoveMode
 from xdg_filter.colmap.mapping import MAPPERS
@@ -410,6 +411,7 @@ main.add_command(evaluate)
 main.add_command(train)
 main.add_command(demo_command)
 main.add_command(weights_command)
+main.add_command(report_command)
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ the database, its undo log and the score store without scoring again (``xdg-filt
 ``report_dir_problem`` is the output-path check to run before any work.
 """
 
+from xdg_filter.html_report.rebuild import Rebuilt, rebuild_report
 from xdg_filter.html_report.write import Written, report_dir_problem, write_report
 
-__all__ = ["Written", "report_dir_problem", "write_report"]
+__all__ = ["Rebuilt", "Written", "rebuild_report", "report_dir_problem", "write_report"]

@@ -51,8 +51,11 @@ code, .mono { font-family: ui-monospace, "SFMono-Regular", Menlo, Consolas, mono
 figure { margin: 0; }
 figure img { display: block; max-width: 100%; height: auto; border: 1px solid var(--rule); }
 figcaption { color: var(--muted); font-size: 12.5px; margin-top: 4px; max-width: 720px; }
-.graph img { width: 700px; }
-.pairs { display: grid; grid-template-columns: repeat(auto-fill, minmax(440px, 1fr)); gap: 18px; }
+.graph { flex: 0 1 calc(50% - 9px); min-width: 0; }
+.graph img { width: 100%; }
+.col { flex: 0 1 650px; min-width: 0; }
+.col td { word-break: break-all; }
+.pairs { display: grid; grid-template-columns: repeat(auto-fill, minmax(400px, 1fr)); gap: 18px; }
 .pair { border: 1px solid var(--rule); border-radius: 6px; overflow: hidden; background: #fff; }
 .pair img { display: block; width: 100%; height: auto; border: 0; }
 .pair .meta { padding: 6px 10px 8px; }

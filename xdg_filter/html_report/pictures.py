@@ -170,7 +170,9 @@ def read_model(path: Path, max_points: int = 60000) -> ModelView:
         centres.append(np.asarray(image.projection_center()))
         rotation = np.asarray(image.cam_from_world().rotation.matrix())
         downs.append(rotation[1])  # the camera's y axis in world coordinates
-    points = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)
+    points = np.zeros((0, 3))
+    if max_points:
+        points = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)
     if len(points) > max_points:
         points = points[np.linspace(0, len(points) - 1, max_points).astype(int)]
     up = -np.mean(downs, axis=0) if downs else np.array([0.0, 0.0, 1.0])
@@ -214,7 +216,7 @@ def draw_model_top_down(
         low, high = cams.min(axis=0), cams.max(axis=0)
     else:
         low, high = np.zeros(2), np.ones(2)
-    margin, top = 20, 34
+    margin, top = 20, 46
     span = np.maximum(high - low, 1e-9)
     scale = min((width - 2 * margin) / span[0], (height - top - margin) / span[1])
     offset = (
@@ -229,7 +231,10 @@ def draw_model_top_down(
         p = px(pts)
         inside = (p[:, 0] >= 0) & (p[:, 0] < width) & (p[:, 1] >= 0) & (p[:, 1] < height)
         p = p[inside]
-        canvas[p[:, 1], p[:, 0]] = (150, 150, 150)
+        canvas[p[:, 1], p[:, 0]] = (110, 110, 110)
+        if len(p) < 20000:  # few points: 2 x 2 dots, or they vanish
+            right, below = np.minimum(p + 1, [width - 1, height - 1]).T
+            canvas[p[:, 1], right] = canvas[below, p[:, 0]] = canvas[below, right] = 110
     if len(cams):
         rank = np.array([order.get(n, 0) for n in view.names], np.float64)
         shade = ((rank - rank.min()) / max(np.ptp(rank), 1) * 255).astype(np.uint8)

@@ -27,6 +27,7 @@ from xdg_filter.html_report.pictures import (
     draw_model_top_down,
     draw_pair,
     read_model,
+    top_down_axes,
     write_jpeg,
 )
 from xdg_filter.html_report.sources import Keypoints, PreEditGeometries, camera_sizes
@@ -56,6 +57,7 @@ def report_dir_problem(
     database: Path,
     images: Path | None = None,
     protected: Sequence[Path] = (),
+    option: str = "--report",
 ) -> str | None:
     """Why ``out_dir`` must not receive a report, or None when it may.
 
@@ -73,19 +75,19 @@ def report_dir_problem(
     for path in guarded:
         target = path.resolve()
         if out == target or out in target.parents:
-            return f"--report {out_dir}: that is (or holds) {path}; choose a new folder"
+            return f"{option} {out_dir}: that is (or holds) {path}; choose a new folder"
     if images is not None:
         folder = Path(images).resolve()
         if out == folder or folder in out.parents:
             return (
-                f"--report {out_dir}: inside the image folder {images}; the thumbnails would "
+                f"{option} {out_dir}: inside the image folder {images}; the thumbnails would "
                 "become images of the scene. Choose a folder outside it"
             )
     if out.exists() and not out.is_dir():
-        return f"--report {out_dir}: exists and is not a folder"
+        return f"{option} {out_dir}: exists and is not a folder"
     if out.is_dir() and any(out.iterdir()) and not (out / MARKER).exists():
         return (
-            f"--report {out_dir}: the folder is not empty and holds no earlier xdg-filter "
+            f"{option} {out_dir}: the folder is not empty and holds no earlier xdg-filter "
             "report; choose an empty or new folder"
         )
     return None
@@ -269,18 +271,48 @@ def draw_graphs(report: Report, out_dir: Path) -> list[tuple[str, str]]:
     draw_match_graph(ids, kept, cut, out_dir / "graph-before.png", names=report.image_names)
     draw_match_graph(ids, kept, [], out_dir / "graph-after.png", names=report.image_names)
     verb = "would remove" if report.dry_run else "removed"
-    return [
+    graphs = [
         (
             "graph-before.png",
-            f"Before: all {len(report.listing.candidates)} candidate pairs; red: the {len(cut)} "
-            f"the filter {verb}. Nodes are laid out from the kept pairs only, so removed pairs "
-            "show as chords across the structure.",
+            f"Before: all {len(report.listing.candidates)} candidate pairs; red arcs: the "
+            f"{len(cut)} the filter {verb}. Nodes are laid out from the kept pairs only, so a "
+            "removed pair shows as an arc across the structure.",
         ),
         (
             "graph-after.png",
             f"After: the {len(kept)} kept pairs; components {fmt_sizes(report.components_after)}.",
         ),
     ]
+    if report.mapping is not None and report.mapping.models:
+        model = report.mapping.models[0]
+        try:
+            view = read_model(model.path, max_points=0)
+        except Exception:  # an unreadable model is reported with the models
+            return graphs
+        ids_by_name = {name: i for i, name in report.image_names.items()}
+        ground = view.centres @ top_down_axes(view).T
+        positions = {
+            ids_by_name[name]: (x, -y)
+            for name, (x, y) in zip(view.names, ground, strict=True)
+            if name in ids_by_name
+        }
+        draw_match_graph(
+            ids,
+            kept,
+            cut,
+            out_dir / "graph-model.png",
+            names=report.image_names,
+            positions=positions,
+        )
+        graphs.append(
+            (
+                "graph-model.png",
+                f"The same pairs with each image at its camera centre in the filtered model "
+                f"(largest model, {model.registered} images, seen from above); images not in "
+                "it in the row below.",
+            )
+        )
+    return graphs
 
 
 def draw_models(report: Report, out_dir: Path) -> list[tuple[str, MappingResult, list]]:
@@ -456,7 +488,7 @@ def scores_block(report: Report, sweep_rows) -> str:
                 current=[abs(r.tau - report.threshold) < 1e-9 for r in sweep_rows],
             )
         )
-    return f'<div class="figures"><div>{text}{svg}</div><div>{sweep}</div></div>'
+    return f'<div class="figures"><div class="col">{text}{svg}</div><div>{sweep}</div></div>'
 
 
 def models_block(models) -> str:
@@ -467,7 +499,7 @@ def models_block(models) -> str:
             for k, m in enumerate(mapping.models)
         ]
         out.append(
-            f"<div><h3>{page.esc(label)} ({page.esc(mapping.mapper)}): "
+            f'<div class="col"><h3>{page.esc(label)} ({page.esc(mapping.mapper)}): '
             f"{mapping.registered_total} of {mapping.images_total} images registered</h3>"
             + page.table(
                 ["model", "registered", "points", "MRE px", "path"],
