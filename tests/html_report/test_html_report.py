@@ -1,0 +1,194 @@
+"""The HTML report: what it shows, where it reads from, what it refuses to overwrite."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from clirun import xdg
+from synthetic import file_hash, row_hashes
+
+from xdg_filter.colmap.database import ColmapDatabase
+from xdg_filter.colmap.mapping import copy_database
+from xdg_filter.engine.score_store import store_path_for
+from xdg_filter.html_report import rebuild_report, report_dir_problem, write_report
+from xdg_filter.html_report.sources import PreEditGeometries
+from xdg_filter.pipeline import FilterOptions, run
+from xdg_filter.scorers import ScorerOptions, make_scorer
+
+
+def filter_run(database: Path, scores: Path, **options):
+    scorer = make_scorer("file", ScorerOptions(scores=(scores,)))
+    return run(FilterOptions(database=database, progress=False, **options), scorer)
+
+
+def linked_files(page: Path) -> list[str]:
+    text = page.read_text(encoding="utf-8")
+    return re.findall(r'(?:src|href)="([^"#][^"]*)"', text)
+
+
+def test_every_link_of_the_page_is_a_relative_file_in_the_report_folder(
+    synthetic, scores_file, tmp_path
+):
+    report = filter_run(synthetic.database, scores_file)
+    written = write_report(report, None, tmp_path / "report")
+    links = linked_files(written.index)
+    assert links, "the page links its pictures"
+    for link in links:
+        assert "://" not in link and not link.startswith("/"), link
+        assert (tmp_path / "report" / link).is_file(), link
+
+
+def test_every_removed_pair_is_drawn_lowest_p_first_with_its_pair_id(
+    synthetic, scores_file, tmp_path
+):
+    report = filter_run(synthetic.database, scores_file)
+    written = write_report(report, None, tmp_path / "report")
+    html = written.index.read_text(encoding="utf-8")
+    assert len(report.removed) == 4
+    for pair in report.removed:
+        assert f"pairs/{pair.pair_id}.jpg" in html
+        assert f"{pair.pair_id}</span>" in html
+        assert (tmp_path / "report" / "pairs" / f"{pair.pair_id}.jpg").is_file()
+    shown = [int(k) for k in re.findall(r'src="pairs/(\d+)\.jpg"', html)]
+    p = [report.p_match[k] for k in shown[:4]]
+    assert p == sorted(p)
+
+
+def test_the_removed_pairs_inliers_come_from_the_undo_log_after_the_edit(
+    synthetic, scores_file, tmp_path
+):
+    before = tmp_path / "before.db"
+    copy_database(synthetic.database, before)
+    report = filter_run(synthetic.database, scores_file)
+    ids = [p.pair_id for p in report.removed]
+    after = PreEditGeometries(report.database, report.edit.undo_log, report.edit.run_id)
+    with ColmapDatabase.open(before, writable=False) as db:
+        original = {r.pair_id: r.inlier_matches for r in db.iter_two_view_geometries(ids)}
+    recovered = after.inlier_matches(ids)
+    for pair_id in ids:
+        assert len(recovered[pair_id]) > 0
+        np.testing.assert_array_equal(recovered[pair_id], original[pair_id])
+
+
+def test_report_json_beside_the_page_is_the_runs_json_report(synthetic, scores_file, tmp_path):
+    report = filter_run(synthetic.database, scores_file)
+    write_report(report, None, tmp_path / "report")
+    written = json.loads((tmp_path / "report" / "report.json").read_text(encoding="utf-8"))
+    assert written == json.loads(json.dumps(report.to_json()))
+
+
+def test_writing_the_report_of_a_dry_run_leaves_the_database_byte_identical(
+    synthetic, scores_file, tmp_path
+):
+    digest = file_hash(synthetic.database)
+    report = filter_run(synthetic.database, scores_file, dry_run=True)
+    write_report(report, None, tmp_path / "report")
+    assert file_hash(synthetic.database) == digest
+    side = [p.name for p in synthetic.database.parent.iterdir() if p.name != "database.db"]
+    assert side == []
+
+
+def test_past_the_cap_an_even_sample_is_drawn_and_the_page_says_so(
+    synthetic, scores_file, tmp_path
+):
+    report = filter_run(synthetic.database, scores_file)
+    written = write_report(report, None, tmp_path / "report", max_pictured=2)
+    html = written.index.read_text(encoding="utf-8")
+    assert "4 pairs were removed: 2 of them are drawn" in html
+    assert len(list((tmp_path / "report" / "pairs").glob("*.jpg"))) == written.pictured
+    listed = (tmp_path / "report" / "removed-list.html").read_text(encoding="utf-8")
+    for pair in report.removed:
+        assert str(pair.pair_id) in listed
+
+
+def images_for(database: Path, folder: Path) -> Path:
+    """Random-texture PNGs of the camera's size for every image of ``database``."""
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    with ColmapDatabase.open(database, writable=False) as db:
+        cameras, of_image = db.read_cameras(), db.image_cameras()
+        for image_id, name in db.image_names().items():
+            camera = cameras[of_image[image_id]]
+            noise = rng.integers(0, 255, (camera.height // 16, camera.width // 16, 3), np.uint8)
+            big = cv2.resize(noise, (camera.width, camera.height), interpolation=cv2.INTER_LINEAR)
+            cv2.imwrite(str(folder / name), big)
+    return folder
+
+
+def test_thumbnails_are_at_most_640_pixels_and_made_once_per_image_content(
+    synthetic, scores_file, tmp_path
+):
+    images = images_for(synthetic.database, tmp_path / "images")
+    report = filter_run(synthetic.database, scores_file, images=images)
+    first = write_report(report, images, tmp_path / "report")
+    thumbs = list((tmp_path / "report" / "thumbs").iterdir())
+    assert first.thumbnails_made == len(thumbs) > 0  # one per image, however many pairs
+    for thumb in thumbs:
+        assert max(cv2.imread(str(thumb)).shape[:2]) <= 640
+    again = write_report(report, images, tmp_path / "report")
+    assert again.thumbnails_made == 0 and again.thumbnails_reused == first.thumbnails_made
+
+
+@pytest.mark.parametrize("side", ["", "-wal", "-shm", "-journal", ".xdg-undo.sqlite"])
+def test_the_report_folder_may_not_be_the_database_or_a_side_file(synthetic, side):
+    database = synthetic.database
+    target = database.with_name(database.name + side)
+    assert "choose a new folder" in report_dir_problem(target, database)
+
+
+def test_the_report_folder_may_not_be_the_score_store_or_inside_the_images(synthetic, tmp_path):
+    database = synthetic.database
+    assert report_dir_problem(store_path_for(database), database)
+    images = tmp_path / "images"
+    images.mkdir()
+    assert "inside the image folder" in report_dir_problem(images / "report", database, images)
+    assert "holds" in report_dir_problem(database.parent, database)
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine", encoding="utf-8")
+    assert "not empty" in report_dir_problem(other, database)
+    assert report_dir_problem(tmp_path / "new", database, images) is None
+
+
+def test_an_earlier_report_folder_may_be_written_again(synthetic, scores_file, tmp_path):
+    report = filter_run(synthetic.database, scores_file)
+    write_report(report, None, tmp_path / "report")
+    assert report_dir_problem(tmp_path / "report", synthetic.database) is None
+
+
+def test_the_report_command_refuses_the_database_as_output_with_exit_2(synthetic):
+    result = xdg("report", synthetic.database, "--out", synthetic.database)
+    assert result.exit_code == 2
+    assert "choose a new folder" in result.stderr
+    undo_log = synthetic.database.with_name("database.db.xdg-undo.sqlite")
+    assert xdg("report", synthetic.database, "--out", undo_log).exit_code == 2
+
+
+def test_the_report_command_rebuilds_the_runs_removed_pairs_without_scoring(
+    synthetic, scores_file, tmp_path
+):
+    report = filter_run(synthetic.database, scores_file)
+    hashes = row_hashes(synthetic.database)
+    result = xdg("report", synthetic.database, "--out", tmp_path / "again")
+    assert result.exit_code == 0, result.stderr
+    assert row_hashes(synthetic.database) == hashes
+    rebuilt = rebuild_report(synthetic.database).report
+    assert rebuilt.to_json()["removed"] == report.to_json()["removed"]
+    assert rebuilt.components_before == report.components_before
+    assert rebuilt.components_after == report.components_after
+    assert rebuilt.threshold == report.threshold and rebuilt.scorer == "file"
+    html = (tmp_path / "again" / "index.html").read_text(encoding="utf-8")
+    assert f"p(match) of {report.kept} kept pair(s) is not recorded" in html
+    for pair in report.removed:
+        assert (tmp_path / "again" / "pairs" / f"{pair.pair_id}.jpg").is_file()
+
+
+def test_the_report_command_says_when_no_run_is_applied(synthetic, tmp_path):
+    result = xdg("report", synthetic.database, "--out", tmp_path / "report")
+    assert result.exit_code == 0, result.stderr
+    assert "no applied run" in result.stderr
