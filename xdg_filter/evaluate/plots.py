@@ -5,6 +5,7 @@ Both functions return the BGR image (H, W, 3) uint8 and write it as PNG when giv
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -47,49 +48,95 @@ def _palette(count: int) -> list[tuple[int, int, int]]:
 
 
 def hop_distances(num_nodes: int, edges: np.ndarray) -> np.ndarray:
-    """(N, N) shortest-path lengths in hops (inf where unreachable), breadth-first in bulk:
-    one (N, N) matrix product per hop."""
-    adjacency = np.zeros((num_nodes, num_nodes), np.float32)
-    adjacency[edges[:, 0], edges[:, 1]] = adjacency[edges[:, 1], edges[:, 0]] = 1
+    """(N, N) shortest-path lengths in hops (inf where unreachable).
+
+    Breadth-first from every node at once: each hop expands the (source, node) pairs reached
+    last through the node's neighbours, so every pair is expanded once (O(N^2 * degree) in
+    all; the dense frontier product cost a matrix product per hop, minutes on a long walk).
+    """
+    ends = np.concatenate([edges[:, 0], edges[:, 1]])
+    others = np.concatenate([edges[:, 1], edges[:, 0]])
+    order = np.argsort(ends, kind="stable")
+    ends, others = ends[order], others[order]
+    start = np.searchsorted(ends, np.arange(num_nodes + 1))
     distance = np.full((num_nodes, num_nodes), np.inf)
     np.fill_diagonal(distance, 0)
-    reached = np.eye(num_nodes, dtype=bool)
-    frontier, hop = reached.copy(), 0
-    while frontier.any():
+    source = node = np.arange(num_nodes)
+    hop = 0
+    while source.size:
         hop += 1
-        frontier = ((frontier.astype(np.float32) @ adjacency) > 0) & ~reached
-        distance[frontier] = hop
-        reached |= frontier
+        degree = start[node + 1] - start[node]
+        first = np.repeat(start[node], degree)
+        offset = np.arange(degree.sum()) - np.repeat(np.cumsum(degree) - degree, degree)
+        source, node = np.repeat(source, degree), others[first + offset]
+        new = np.isinf(distance[source, node])
+        key = np.unique(source[new] * num_nodes + node[new])
+        source, node = np.divmod(key, num_nodes)
+        distance[source, node] = hop
     return distance
 
 
-def stress_layout(distance: np.ndarray, iterations: int = 150) -> np.ndarray:
+def stress_layout(distance: np.ndarray, iterations: int | None = None) -> np.ndarray:
     """Positions whose distances match ``distance`` (stress majorization, weights 1/d^2).
 
-    Classical MDS gives the start; the localized majorization updates of Gansner et al. (2004,
-    "Graph drawing by stress majorization", eq. 6) refine it. A chain of photos taken along a
-    street comes out as a line, a ring as a ring: what hop distances say, not what forces do.
+    Classical MDS gives the start; the majorization updates of Gansner et al. (2004, "Graph
+    drawing by stress majorization", eq. 6, all nodes at once) refine it. A chain of photos
+    taken along a street comes out as a line, a ring as a ring: what hop distances say.
     """
     n = len(distance)
     d = distance.copy()
     d[~np.isfinite(d)] = np.nanmax(np.where(np.isfinite(d), d, np.nan)) + 1
-    centred = -0.5 * (d**2 - (d**2).mean(axis=0) - (d**2).mean(axis=1)[:, None] + (d**2).mean())
-    values, vectors = np.linalg.eigh(centred)
-    position = vectors[:, -2:][:, ::-1] * np.sqrt(np.maximum(values[-2:][::-1], 1e-9))
-    position += np.random.default_rng(0).normal(0, 1e-3, position.shape)  # split equal rows
+    squared = d**2
+    centred = -0.5 * (
+        squared - squared.mean(axis=0) - squared.mean(axis=1)[:, None] + squared.mean()
+    )
+    # Its two leading eigenvectors by subspace iteration: a full eigh costs seconds at N = 1000.
+    rng = np.random.default_rng(0)
+    basis = np.linalg.qr(rng.normal(size=(n, 2)))[0]
+    for _ in range(40):
+        basis = np.linalg.qr(centred @ basis)[0]
+    values = np.maximum(np.einsum("ik,ij,jk->k", basis, centred, basis), 1e-9)
+    position = basis * np.sqrt(values)
+    position += rng.normal(0, 1e-3, position.shape)  # split equal rows
     weight = np.zeros_like(d)
     off = ~np.eye(n, dtype=bool)
-    weight[off] = 1.0 / d[off] ** 2
+    weight[off] = 1.0 / squared[off]
     total = weight.sum(axis=1, keepdims=True)
+    # float32 from here: the (N, N) passes are memory-bound, and a picture needs no more.
+    weight, target = weight.astype(np.float32), (weight * d).astype(np.float32)
+    position = position.astype(np.float32)
+    if iterations is None:  # the picture settles sooner than the stress: fewer when big
+        iterations = 100 if n <= 300 else 40
     for _ in range(iterations):
-        delta = position[:, None, :] - position[None, :, :]
-        length = np.maximum(np.linalg.norm(delta, axis=2), 1e-9)
-        pull = weight * d / length
-        position = (weight @ position + (pull[:, :, None] * delta).sum(axis=1)) / total
-    return position
+        norms = (position**2).sum(axis=1)
+        length = np.sqrt(
+            np.maximum(norms[:, None] + norms[None, :] - 2 * position @ position.T, 1e-18)
+        )
+        pull = target / length
+        np.fill_diagonal(pull, 0)
+        # sum_j w_ij x_j + sum_j pull_ij (x_i - x_j), without (N, N, 2) temporaries
+        moved = weight @ position + pull.sum(axis=1, keepdims=True) * position - pull @ position
+        position = moved / total
+    return position.astype(np.float64)
+
+
+_recent_layouts: dict[bytes, np.ndarray] = {}  # a before and an after picture share one
 
 
 def graph_layout(num_nodes: int, edges: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """:func:`compute_graph_layout`, remembered for the last few graphs (seconds at N = 1000)."""
+    digest = hashlib.blake2b(digest_size=16)
+    for part in (np.int64(num_nodes), np.ascontiguousarray(edges, np.int64), weights):
+        digest.update(np.ascontiguousarray(part).tobytes())
+    key = digest.digest()
+    if key not in _recent_layouts:
+        if len(_recent_layouts) >= 4:
+            _recent_layouts.pop(next(iter(_recent_layouts)))
+        _recent_layouts[key] = compute_graph_layout(num_nodes, edges, weights)
+    return _recent_layouts[key].copy()
+
+
+def compute_graph_layout(num_nodes: int, edges: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Deterministic layout of one connected graph; returns (N, 2) in [0, 1], aspect kept.
 
     Up to _STRESS_NODES nodes: stress majorization on hop distances (:func:`stress_layout`),
