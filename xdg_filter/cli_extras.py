@@ -26,9 +26,15 @@ from xdg_filter.errors import XdgFilterError
     is_flag=True,
     help="Filter with the renderer's ground truth instead of the geometric scorer.",
 )
+@click.option(
+    "--report",
+    "report_dir",
+    type=click.Path(path_type=Path),
+    help="Write the HTML report of the filter run here (default with --folder: FOLDER/report).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the filter report as JSON on stdout.")
 @click.option("--quiet", "-q", is_flag=True, help="Only the verdict.")
-def demo_command(folder, seed, known_answer, as_json, quiet) -> None:
+def demo_command(folder, seed, known_answer, report_dir, as_json, quiet) -> None:
     """Render a scene with two identical buildings, match it, filter it, map before and after.
 
     Plain mapping folds the scene (images of one building registered at the other's place);
@@ -41,11 +47,24 @@ def demo_command(folder, seed, known_answer, as_json, quiet) -> None:
     from xdg_filter.demo.run import run_demo
 
     say = (lambda m: None) if quiet else (lambda m: click.echo(f"xdg-filter: {m}", err=True))
+    if report_dir is None and folder is not None:
+        report_dir = folder / "report"
     with tempfile.TemporaryDirectory(prefix="xdg-filter-demo-") as scratch:
         where = folder or Path(scratch) / "demo"
+        if report_dir is not None:
+            from xdg_filter.html_report import report_dir_problem
+
+            problem = report_dir_problem(report_dir, where / "database.db", where / "images")
+            if problem:
+                raise click.UsageError(problem)
         try:
             result = run_demo(
-                where, seed=seed, known_answer=known_answer, progress=say, show_progress=not quiet
+                where,
+                seed=seed,
+                known_answer=known_answer,
+                progress=say,
+                show_progress=not quiet,
+                report_dir=report_dir,
             )
         except XdgFilterError as err:
             fail(err)
@@ -65,7 +84,10 @@ def demo_command(folder, seed, known_answer, as_json, quiet) -> None:
         click.echo("demo: the filtered scene is not correct; please report this", err=True)
         sys.exit(1)
     click.echo(
-        "demo: repaired: the fold is gone" + (f"; files in {folder}" if folder else ""), err=True
+        "demo: repaired: the fold is gone"
+        + (f"; files in {folder}" if folder else "")
+        + (f"; report: {report_dir / 'index.html'}" if report_dir else ""),
+        err=True,
     )
 
 

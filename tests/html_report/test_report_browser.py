@@ -43,9 +43,7 @@ def test_the_report_of_a_run_loads_offline_with_every_picture(synthetic, scores_
     assert any(not image["naturalWidth"] for image in broken.images)
 
 
-def test_the_demo_scenes_report_with_both_models_loads_from_a_copied_folder(
-    demo_scene, tmp_path
-):
+def test_the_demo_scenes_report_with_both_models_loads_from_a_copied_folder(demo_scene, tmp_path):
     database = tmp_path / "database.db"
     copy_database(demo_scene.database_path, database)
     options = FilterOptions(

@@ -41,11 +41,13 @@ def run_demo(
     known_answer: bool = False,
     progress=lambda message: None,
     show_progress: bool = True,
+    report_dir: Path | None = None,
 ) -> DemoResult:
     """Build the scene in ``folder``, filter it with ``scorer``, map before and after.
 
     ``scorer`` defaults to the weight-free geometric scorer, which needs only the database;
     ``known_answer=True`` applies the renderer's ground truth through a score file instead.
+    ``report_dir``: write the HTML report there (:func:`xdg_filter.html_report.write_report`).
     """
     progress(f"rendering the demo scene and matching it with pycolmap SIFT in {folder}")
     scene = build_demo(folder, SceneOptions(seed=seed))
@@ -67,6 +69,11 @@ def run_demo(
         run_info={"demo_seed": seed},
     )
     report = run(options, scorer, progress=progress)
+    if report_dir is not None:
+        from xdg_filter.html_report import write_report
+
+        progress(f"writing the HTML report into {report_dir}")
+        write_report(report, scene.image_path, report_dir)
     return DemoResult(
         scene,
         report,

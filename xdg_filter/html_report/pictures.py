@@ -7,11 +7,14 @@ again over the same folder decodes nothing.
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image
 
 THUMB_EDGE = 640  # longest edge of a thumbnail, pixels
 PAIR_HEIGHT = 340  # height of each half of a pair picture
@@ -22,63 +25,109 @@ MISSING = (205, 205, 205)
 
 @dataclass(frozen=True)
 class Thumbnail:
-    image: np.ndarray | None  # BGR, long edge <= THUMB_EDGE; None when the file is unreadable
-    file: str | None  # path relative to the report folder
+    file: str | None  # path relative to the report folder; None when there is no picture
     problem: str | None = None  # why there is no picture
 
 
 class Thumbnails:
-    """Thumbnails of the database's images in ``folder`` (``<fingerprint>.jpg``)."""
+    """Thumbnails of the database's images in ``folder`` (``<fingerprint>.jpg``).
 
-    def __init__(self, images: Path | None, folder: Path):
-        self.images, self.folder = images, folder
+    :meth:`prepare` makes the missing ones (in threads: OpenCV releases the GIL) and
+    :meth:`image` reads one back; only the last ``keep`` decoded thumbnails stay in memory.
+    """
+
+    def __init__(self, images: Path | None, folder: Path, keep: int = 128):
+        self.images, self.folder, self.keep = images, folder, keep
         self._by_name: dict[str, Thumbnail] = {}
+        self._decoded: dict[str, np.ndarray] = {}
+        self._lock = threading.Lock()
         self.made = self.reused = 0
+
+    def prepare(self, names, pool: ThreadPoolExecutor) -> None:
+        todo = sorted(set(names) - set(self._by_name))
+        for name, thumb in zip(todo, pool.map(self._make, todo), strict=True):
+            self._by_name[name] = thumb
 
     def __getitem__(self, name: str) -> Thumbnail:
         if name not in self._by_name:
             self._by_name[name] = self._make(name)
         return self._by_name[name]
 
+    def image(self, name: str) -> np.ndarray | None:
+        thumb = self[name]
+        if thumb.file is None:
+            return None
+        with self._lock:
+            if name in self._decoded:
+                return self._decoded[name]
+        image = cv2.imread(str(self.folder.parent / thumb.file), cv2.IMREAD_COLOR)
+        with self._lock:
+            if len(self._decoded) >= self.keep:
+                self._decoded.pop(next(iter(self._decoded)))
+            self._decoded[name] = image
+        return image
+
     def _make(self, name: str) -> Thumbnail:
         from xdg_filter.engine.score_store import file_fingerprint
 
         if self.images is None:
-            return Thumbnail(None, None, "no --images folder given")
+            return Thumbnail(None, "no --images folder given")
         path = self.images / name
         if not path.is_file():
-            return Thumbnail(None, None, f"{path} not found")
+            return Thumbnail(None, f"{path} not found")
         target = self.folder / f"{file_fingerprint(path)}.jpg"
         relative = f"{self.folder.name}/{target.name}"
         if target.is_file():
-            image = cv2.imread(str(target), cv2.IMREAD_COLOR)
-            if image is not None:
+            with self._lock:
                 self.reused += 1
-                return Thumbnail(image, relative)
-        # Keypoints are in the pixel frame COLMAP decoded, which ignores EXIF orientation.
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+            return Thumbnail(relative)
+        image = _decode_at_least(path, THUMB_EDGE)
         if image is None:
-            return Thumbnail(None, None, f"{path} cannot be decoded")
+            return Thumbnail(None, f"{path} cannot be decoded")
         scale = THUMB_EDGE / max(image.shape[:2])
         if scale < 1:
             size = (round(image.shape[1] * scale), round(image.shape[0] * scale))
             image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
         self.folder.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(target), image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-        self.made += 1
-        return Thumbnail(image, relative)
+        partial = target.with_name(f"{target.stem}.{threading.get_ident()}.part.jpg")
+        cv2.imwrite(str(partial), image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        partial.replace(target)  # a killed run leaves no truncated thumbnail under its hash
+        with self._lock:
+            self.made += 1
+        return Thumbnail(relative)
 
 
-def _panel(thumb: Thumbnail, size: tuple[int, int]) -> tuple[np.ndarray, float, float]:
+def _decode_at_least(path: Path, edge: int) -> np.ndarray | None:
+    """The image, decoded at 1/2, 1/4 or 1/8 size when that still leaves ``edge`` pixels on
+    its long side (JPEG decodes that much faster: a 4000-pixel photo 5-10x)."""
+    # Keypoints are in the pixel frame COLMAP decoded, which ignores EXIF orientation.
+    flags = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+    try:
+        with Image.open(path) as header:
+            long_side = max(header.size)
+    except (OSError, ValueError):
+        long_side = 0
+    for factor, reduced in (
+        (8, cv2.IMREAD_REDUCED_COLOR_8),
+        (4, cv2.IMREAD_REDUCED_COLOR_4),
+        (2, cv2.IMREAD_REDUCED_COLOR_2),
+    ):
+        if long_side // factor >= edge:
+            flags = reduced | cv2.IMREAD_IGNORE_ORIENTATION
+            break
+    return cv2.imread(str(path), flags)
+
+
+def _panel(thumb: np.ndarray | None, size: tuple[int, int]) -> tuple[np.ndarray, float, float]:
     """The image scaled to PAIR_HEIGHT (or a grey stand-in of the camera's shape), and the
     factors from keypoint pixels (camera ``size``) to panel pixels."""
     width, height = size
     panel_width = max(1, round(width * PAIR_HEIGHT / height))
-    if thumb.image is None:
+    if thumb is None:
         panel = np.full((PAIR_HEIGHT, panel_width, 3), MISSING, np.uint8)
         cv2.putText(panel, "no image", (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (90, 90, 90), 1, 16)
     else:
-        panel = cv2.resize(thumb.image, (panel_width, PAIR_HEIGHT), interpolation=cv2.INTER_AREA)
+        panel = cv2.resize(thumb, (panel_width, PAIR_HEIGHT), interpolation=cv2.INTER_AREA)
     return panel, panel_width / width, PAIR_HEIGHT / height
 
 
@@ -96,8 +145,8 @@ def _hue_colours(values: np.ndarray) -> np.ndarray:
 
 
 def draw_pair(
-    thumb1: Thumbnail,
-    thumb2: Thumbnail,
+    thumb1: np.ndarray | None,
+    thumb2: np.ndarray | None,
     size1: tuple[int, int],
     size2: tuple[int, int],
     keypoints1: np.ndarray,

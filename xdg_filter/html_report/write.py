@@ -9,9 +9,11 @@ copied or zipped as a whole.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -223,40 +225,57 @@ def near_tau_pairs(report: Report, count: int = NEAR_TAU) -> list[CandidatePair]
 
 
 def draw_pairs(report, pairs, geometries, thumbs, out_dir, evidence) -> list[page.PairCard]:
+    """Draw and write every pair picture; OpenCV releases the GIL, so threads share the work
+    (SQLite reads stay on this thread)."""
     sizes = camera_sizes(report.database)
     matches = geometries.inlier_matches(c.pair_id for c in pairs)
     removed = {c.pair_id for c in report.removed}
-    cards = []
-    with Keypoints(report.database) as keypoints:
-        for c in pairs:
-            t1, t2 = thumbs[c.name1], thumbs[c.name2]
-            size1 = sizes.get(c.image_id1, (640, 480))
-            size2 = sizes.get(c.image_id2, (640, 480))
-            inliers = matches.get(c.pair_id, np.zeros((0, 2), np.uint32))
-            picture = draw_pair(
-                t1, t2, size1, size2, keypoints[c.image_id1], keypoints[c.image_id2], inliers
+    workers = min(8, os.cpu_count() or 2)
+
+    def draw(c, keypoints1, keypoints2, inliers) -> page.PairCard:
+        size1 = sizes.get(c.image_id1, (640, 480))
+        size2 = sizes.get(c.image_id2, (640, 480))
+        picture = draw_pair(
+            thumbs.image(c.name1),
+            thumbs.image(c.name2),
+            size1,
+            size2,
+            keypoints1,
+            keypoints2,
+            inliers,
+        )
+        name = f"pairs/{c.pair_id}.jpg"
+        write_jpeg(out_dir / name, picture)
+        problems = sorted({t.problem for t in (thumbs[c.name1], thumbs[c.name2]) if t.problem})
+        if not len(inliers):
+            problems.append("no stored inliers to draw")
+        return page.PairCard(
+            name,
+            picture.shape[1],
+            picture.shape[0],
+            c.name1,
+            c.name2,
+            report.p_match.get(c.pair_id),
+            c.pair_id in removed,
+            c.num_inliers,
+            c.pair_id,
+            evidence.get(c.pair_id, ""),
+            "; ".join(problems),
+        )
+
+    with ThreadPoolExecutor(workers) as pool, Keypoints(report.database) as keypoints:
+        thumbs.prepare((n for c in pairs for n in (c.name1, c.name2)), pool)
+        futures = [
+            pool.submit(
+                draw,
+                c,
+                keypoints[c.image_id1],
+                keypoints[c.image_id2],
+                matches.get(c.pair_id, np.zeros((0, 2), np.uint32)),
             )
-            name = f"pairs/{c.pair_id}.jpg"
-            write_jpeg(out_dir / name, picture)
-            problems = sorted({t.problem for t in (t1, t2) if t.problem})
-            if not len(inliers):
-                problems.append("no stored inliers to draw")
-            cards.append(
-                page.PairCard(
-                    name,
-                    picture.shape[1],
-                    picture.shape[0],
-                    c.name1,
-                    c.name2,
-                    report.p_match.get(c.pair_id),
-                    c.pair_id in removed,
-                    c.num_inliers,
-                    c.pair_id,
-                    evidence.get(c.pair_id, ""),
-                    "; ".join(problems),
-                )
-            )
-    return cards
+            for c in pairs
+        ]
+        return [future.result() for future in futures]
 
 
 def draw_graphs(report: Report, out_dir: Path) -> list[tuple[str, str]]:
