@@ -35,6 +35,7 @@ class PageResult:
     title: str
     height: int
     png: bytes
+    extra: object = None  # the value of ``extra`` evaluated in the page
 
 
 class _Pipe:
@@ -87,7 +88,9 @@ def _as_fds_3_and_4(commands: int, replies: int) -> None:
     os.dup2(replies, 4)
 
 
-def render(url: str, width: int = 1400, timeout: float = 60.0) -> PageResult:
+def render(
+    url: str, width: int = 1400, timeout: float = 60.0, extra: str | None = None
+) -> PageResult:
     chromium = find_chromium()
     if chromium is None:
         raise RuntimeError("chromium not found")
@@ -138,7 +141,21 @@ def render(url: str, width: int = 1400, timeout: float = 60.0) -> PageResult:
             " naturalWidth: i.naturalWidth, complete: i.complete}))})"
         )
         value = pipe.send("Runtime.evaluate", {"expression": probe, "returnByValue": True}, session)
+        tall = int(json.loads(value["result"]["value"])["height"])
+        # The whole page in one viewport, so that the screenshot lays out as measured.
+        pipe.send(
+            "Emulation.setDeviceMetricsOverride",
+            {"width": width, "height": tall, "deviceScaleFactor": 1, "mobile": False},
+            session,
+        )
+        value = pipe.send("Runtime.evaluate", {"expression": probe, "returnByValue": True}, session)
         state = json.loads(value["result"]["value"])
+        extra_value = None
+        if extra is not None:
+            reply = pipe.send(
+                "Runtime.evaluate", {"expression": extra, "returnByValue": True}, session
+            )
+            extra_value = reply["result"].get("value")
         height = int(state["height"])
         shot = pipe.send(
             "Page.captureScreenshot",
@@ -162,7 +179,12 @@ def render(url: str, width: int = 1400, timeout: float = 60.0) -> PageResult:
                 entry = params["entry"]
                 errors.append(f"{entry.get('text')} {entry.get('url', '')}".strip())
         return PageResult(
-            errors, state["images"], state["title"], height, base64.b64decode(shot["data"])
+            errors,
+            state["images"],
+            state["title"],
+            height,
+            base64.b64decode(shot["data"]),
+            extra_value,
         )
     finally:
         with contextlib.suppress(Exception):  # it may be gone already

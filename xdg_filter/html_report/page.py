@@ -53,8 +53,9 @@ figure img { display: block; max-width: 100%; height: auto; border: 1px solid va
 figcaption { color: var(--muted); font-size: 12.5px; margin-top: 4px; max-width: 720px; }
 .graph { flex: 0 1 calc(50% - 9px); min-width: 0; }
 .graph img { width: 100%; }
-.col { flex: 0 1 650px; min-width: 0; }
+.col { flex: 1 1 560px; max-width: 680px; min-width: 0; }
 .col td { word-break: break-all; }
+.col svg { max-width: 100%; height: auto; }
 .pairs { display: grid; grid-template-columns: repeat(auto-fill, minmax(400px, 1fr)); gap: 18px; }
 .pair { border: 1px solid var(--rule); border-radius: 6px; overflow: hidden; background: #fff; }
 .pair img { display: block; width: 100%; height: auto; border: 0; }
@@ -214,7 +215,7 @@ def histogram_svg(
     removed: Sequence[int],
     kept: Sequence[int],
     threshold: float,
-    width: int = 700,
+    width: int = 640,
     height: int = 300,
 ) -> str:
     """Stacked bars of p(match) per bin (removed red, kept grey-blue), tau dashed."""

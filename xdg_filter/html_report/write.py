@@ -278,7 +278,7 @@ def draw_pairs(report, pairs, geometries, thumbs, out_dir, evidence) -> list[pag
         return [future.result() for future in futures]
 
 
-def draw_graphs(report: Report, out_dir: Path) -> list[tuple[str, str]]:
+def draw_graphs(report: Report, out_dir: Path) -> list[tuple[str, str, tuple[int, int]]]:
     from xdg_filter.evaluate.plots import draw_match_graph
 
     removed = {p.pair_id for p in report.removed}
@@ -296,10 +296,12 @@ def draw_graphs(report: Report, out_dir: Path) -> list[tuple[str, str]]:
             f"Before: all {len(report.listing.candidates)} candidate pairs; red arcs: the "
             f"{len(cut)} the filter {verb}. Nodes are laid out from the kept pairs only, so a "
             "removed pair shows as an arc across the structure.",
+            (1280, 960),
         ),
         (
             "graph-after.png",
             f"After: the {len(kept)} kept pairs; components {fmt_sizes(report.components_after)}.",
+            (1280, 960),
         ),
     ]
     if report.mapping is not None and report.mapping.models:
@@ -322,6 +324,7 @@ def draw_graphs(report: Report, out_dir: Path) -> list[tuple[str, str]]:
             out_dir / "graph-model.png",
             names=report.image_names,
             positions=positions,
+            size=(1280, 720),  # a capture path from above is wider than it is deep
         )
         graphs.append(
             (
@@ -329,6 +332,7 @@ def draw_graphs(report: Report, out_dir: Path) -> list[tuple[str, str]]:
                 f"The same pairs with each image at its camera centre in the filtered model "
                 f"(largest model, {model.registered} images, seen from above); images not in "
                 "it in the row below.",
+                (1280, 720),
             )
         )
     return graphs
@@ -409,7 +413,7 @@ def page_top(report, notes, graphs, models, sweep_rows, num_removed) -> str:
         "graph",
         "Match graph",
         '<div class="figures">'
-        + "".join(page.figure(src, text, "graph", 1280, 960) for src, text in graphs)
+        + "".join(page.figure(src, text, "graph", *size) for src, text, size in graphs)
         + "</div>",
     )
     body += page.section("scores", "p(match) and \u03c4", scores_block(report, sweep_rows))
