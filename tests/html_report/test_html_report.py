@@ -31,16 +31,20 @@ def linked_files(page: Path) -> list[str]:
     return re.findall(r'(?:src|href)="([^"#][^"]*)"', text)
 
 
-def test_every_link_of_the_page_is_a_relative_file_in_the_report_folder(
+def test_every_link_of_every_page_is_a_relative_file_in_the_report_folder(
     synthetic, scores_file, tmp_path
 ):
     report = filter_run(synthetic.database, scores_file)
-    written = write_report(report, None, tmp_path / "report")
-    links = linked_files(written.index)
-    assert links, "the page links its pictures"
-    for link in links:
-        assert "://" not in link and not link.startswith("/"), link
-        assert (tmp_path / "report" / link).is_file(), link
+    written = write_report(report, None, tmp_path / "report", page_size=3)
+    pages = sorted((tmp_path / "report").glob("*.html"))
+    assert [p.name for p in pages] == ["index.html", "removed-2.html", "removed-list.html"]
+    for page in pages:
+        links = linked_files(page)
+        assert links, f"{page.name} links somewhere"
+        for link in links:
+            assert "://" not in link and not link.startswith("/"), link
+            assert (tmp_path / "report" / link).is_file(), link
+    assert 'href="removed-2.html"' in written.index.read_text(encoding="utf-8")
 
 
 def test_every_removed_pair_is_drawn_lowest_p_first_with_its_pair_id(
@@ -192,3 +196,21 @@ def test_the_report_command_says_when_no_run_is_applied(synthetic, tmp_path):
     result = xdg("report", synthetic.database, "--out", tmp_path / "report")
     assert result.exit_code == 0, result.stderr
     assert "no applied run" in result.stderr
+
+
+def test_the_report_command_takes_the_kept_pairs_scores_from_the_score_store(
+    synthetic, scores_file, tmp_path
+):
+    from xdg_filter.engine.score_store import ScoreStore
+
+    report = filter_run(synthetic.database, scores_file)
+    names = {c.pair_id: (c.name1, c.name2) for c in report.listing.candidates}
+    fingerprints = {name: "f" + name for pair in names.values() for name in pair}
+    with ScoreStore(store_path_for(synthetic.database), "model", 560) as store:
+        store.add([(*names[k], p) for k, p in report.p_match.items()], fingerprints)
+    rebuilt = rebuild_report(synthetic.database)
+    assert rebuilt.report.p_match == pytest.approx(report.p_match)
+    assert any("from the score store" in note for note in rebuilt.notes)
+    written = write_report(rebuilt.report, None, tmp_path / "again", notes=rebuilt.notes)
+    html = written.index.read_text(encoding="utf-8")
+    assert "\u03c4 sweep" in html and "Kept pairs closest to \u03c4 (24)" in html

@@ -7,6 +7,18 @@ the database, its undo log and the score store without scoring again (``xdg-filt
 """
 
 from xdg_filter.html_report.rebuild import Rebuilt, rebuild_report
-from xdg_filter.html_report.write import Written, report_dir_problem, write_report
+from xdg_filter.html_report.write import (
+    Written,
+    report_dir_problem,
+    sweep_of_report,
+    write_report,
+)
 
-__all__ = ["Rebuilt", "Written", "rebuild_report", "report_dir_problem", "write_report"]
+__all__ = [
+    "Rebuilt",
+    "Written",
+    "rebuild_report",
+    "report_dir_problem",
+    "sweep_of_report",
+    "write_report",
+]

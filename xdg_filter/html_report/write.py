@@ -103,6 +103,7 @@ def write_report(
     sweep_rows: Sequence[SweepRow] | None = None,
     notes: Sequence[str] = (),
     max_pictured: int = MAX_PICTURED,
+    page_size: int = PAGE_SIZE,
 ) -> Written:
     """Write ``out_dir/index.html`` and its pictures for ``report``; returns what it wrote.
 
@@ -159,12 +160,12 @@ def write_report(
 
     clock = time.perf_counter()
     if sweep_rows is None:
-        sweep_rows = compute_sweep(report)
+        sweep_rows = sweep_of_report(report)
     (out_dir / "report.json").write_text(json.dumps(report.to_json(), indent=2), encoding="utf-8")
-    pages = [f"removed-{k + 1}.html" for k in range(max(1, -(-len(removed_cards) // PAGE_SIZE)))]
+    pages = [f"removed-{k + 1}.html" for k in range(max(1, -(-len(removed_cards) // page_size)))]
     pages[0] = "index.html"
     body = page_top(report, notes, graphs, models, sweep_rows, len(removed))
-    first = removed_cards[:PAGE_SIZE]
+    first = removed_cards[:page_size]
     body += page.section(
         "removed",
         f"Removed pairs ({len(removed)}), lowest p(match) first",
@@ -193,7 +194,7 @@ def write_report(
     ]
     written.index.write_text(page.document(title, subtitle, body, toc), encoding="utf-8")
     for k in range(1, len(pages)):
-        chunk = removed_cards[k * PAGE_SIZE : (k + 1) * PAGE_SIZE]
+        chunk = removed_cards[k * page_size : (k + 1) * page_size]
         body = (
             '<p><a href="index.html">&larr; back to the summary</a></p>'
             + page.pager(pages, k)
@@ -201,7 +202,7 @@ def write_report(
             + page.pager(pages, k)
         )
         sub = (
-            f"{subtitle} \u2014 removed pairs {k * PAGE_SIZE + 1}\u2013{k * PAGE_SIZE + len(chunk)}"
+            f"{subtitle} \u2014 removed pairs {k * page_size + 1}\u2013{k * page_size + len(chunk)}"
         )
         (out_dir / pages[k]).write_text(page.document(title, sub, body), encoding="utf-8")
     for stale in out_dir.glob("removed-*.html"):
@@ -287,6 +288,8 @@ def draw_graphs(report: Report, out_dir: Path) -> list[tuple[str, str, tuple[int
     ]
     cut = [(c.image_id1, c.image_id2) for c in report.listing.candidates if c.pair_id in removed]
     ids = sorted(report.image_names)
+    if not ids:
+        return []
     draw_match_graph(ids, kept, cut, out_dir / "graph-before.png", names=report.image_names)
     draw_match_graph(ids, kept, [], out_dir / "graph-after.png", names=report.image_names)
     verb = "would remove" if report.dry_run else "removed"
@@ -362,7 +365,9 @@ def draw_models(report: Report, out_dir: Path) -> list[tuple[str, MappingResult,
     return shown
 
 
-def compute_sweep(report: Report) -> list[SweepRow] | None:
+def sweep_of_report(report: Report) -> list[SweepRow] | None:
+    """The tau sweep of the run's scores (None when kept pairs' scores are not known): what
+    ``--sweep`` prints, without scoring again."""
     scored = [c for c in report.listing.candidates if c.pair_id in report.p_match]
     missing = [c for c in report.listing.candidates if c.pair_id not in report.p_match]
     if any(c.pair_id not in report.unscored for c in missing):
@@ -406,6 +411,15 @@ def page_top(report, notes, graphs, models, sweep_rows, num_removed) -> str:
     body = page.cards(boxes)
     body += page.note(notes, "Read this first")
     body += page.note(report.warnings, "Warnings", warn=True)
+    unscored = report.to_json()["unscored"]
+    body += page.note(
+        [
+            f"{u['image1']}  {u['image2']}  (pair_id {u['pair_id']}): {u['reason']}"
+            for u in unscored[:50]
+        ]
+        + ([f"... {len(unscored) - 50} more in report.json"] if len(unscored) > 50 else []),
+        f"{len(unscored)} candidate pair(s) could not be scored and were kept untouched",
+    )
     if report.mapping_error:
         body += page.note([report.mapping_error], "The mapper failed", warn=True)
     body += page.section("summary", "Run summary", page.facts(summary_rows(report)))
