@@ -21,7 +21,7 @@ WHITE, BLACK, GREY = (255, 255, 255), (0, 0, 0), (150, 150, 150)
 RED, GREEN, BLUE = (40, 40, 220), (60, 160, 60), (200, 110, 30)  # BGR
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 _EXACT_REPULSION = 400  # nodes up to which the layout computes every pairwise repulsion
-_STRESS_NODES = 1000  # up to here a component is laid out by stress (O(N^2) memory, ~1 s)
+_STRESS_NODES = 1000  # up to here a component is laid out by stress (O(N^2); 2-6 s at 1000)
 
 
 def _write(image: np.ndarray, path: str | Path | None) -> np.ndarray:
@@ -52,7 +52,8 @@ def hop_distances(num_nodes: int, edges: np.ndarray) -> np.ndarray:
 
     Breadth-first from every node at once: each hop expands the (source, node) pairs reached
     last through the node's neighbours, so every pair is expanded once (O(N^2 * degree) in
-    all; the dense frontier product cost a matrix product per hop, minutes on a long walk).
+    all; a dense frontier product costs an (N, N) matrix product per hop: over a minute for a
+    1,000-image walk of 100 hops).
     """
     ends = np.concatenate([edges[:, 0], edges[:, 1]])
     others = np.concatenate([edges[:, 1], edges[:, 0]])
@@ -79,8 +80,8 @@ def hop_distances(num_nodes: int, edges: np.ndarray) -> np.ndarray:
 def stress_layout(distance: np.ndarray, iterations: int | None = None) -> np.ndarray:
     """Positions whose distances match ``distance`` (stress majorization, weights 1/d^2).
 
-    Classical MDS gives the start; the majorization updates of Gansner et al. (2004, "Graph
-    drawing by stress majorization", eq. 6, all nodes at once) refine it. A chain of photos
+    Classical MDS gives the start; the majorization update of Gansner, Koren and North (2004,
+    "Graph drawing by stress majorization"), all nodes at once, refines it. A chain of photos
     taken along a street comes out as a line, a ring as a ring: what hop distances say.
     """
     n = len(distance)

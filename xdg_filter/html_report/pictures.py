@@ -230,17 +230,21 @@ def read_model(path: Path, max_points: int = 60000) -> ModelView:
 
 
 def top_down_axes(view: ModelView) -> np.ndarray:
-    """(2, 3): the ground-plane axes, the first along the cameras' main direction of travel."""
+    """(2, 3): the picture's x (right) and y (down) axes for a view from above.
+
+    x follows the cameras' main direction of travel; y = x x up, so that the picture is the
+    ground seen from above, not its mirror image.
+    """
     up = view.up
     helper = np.eye(3)[np.argmin(np.abs(up))]
     first = np.cross(up, helper)
     first /= np.linalg.norm(first)
-    second = np.cross(up, first)
     if len(view.centres) >= 2:
-        flat = (view.centres - view.centres.mean(axis=0)) @ np.stack([first, second]).T
+        plane = np.stack([first, np.cross(up, first)])
+        flat = (view.centres - view.centres.mean(axis=0)) @ plane.T
         _, _, vt = np.linalg.svd(flat, full_matrices=False)
-        first, second = vt[0] @ np.stack([first, second]), vt[1] @ np.stack([first, second])
-    return np.stack([first, second])
+        first = vt[0] @ plane
+    return np.stack([first, np.cross(first, up)])
 
 
 def draw_model_top_down(

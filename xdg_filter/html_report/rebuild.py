@@ -36,9 +36,8 @@ from xdg_filter.html_report.sources import (
     saved_geometries,
     stored_scores,
 )
+from xdg_filter.pipeline import DEFAULT_MIN_INLIERS, DEFAULT_THRESHOLD
 from xdg_filter.report import Report
-
-DEFAULT_MIN_INLIERS = 15  # the pipeline's; used only when the undo log has no run
 
 
 @dataclass
@@ -62,7 +61,9 @@ def rebuild_report(
     log = undo_log_path(database)
     notes = []
     run = latest_applied_run(log)
-    min_inliers = DEFAULT_MIN_INLIERS if run is None else run.info.get("min_inliers", 15)
+    min_inliers = (
+        DEFAULT_MIN_INLIERS if run is None else run.info.get("min_inliers", DEFAULT_MIN_INLIERS)
+    )
     with ColmapDatabase.open(database, writable=False) as db:
         image_names = db.image_names()
         listing = db.list_pairs(min_inliers)
@@ -78,9 +79,10 @@ def rebuild_report(
             + (f" ({runs.get('undone', 0)} run(s) undone)" if runs else " (no undo log)")
             + "; the page shows the database as it is, and no score is known"
         )
-        threshold, scorer, mode, tables = 0.8, "unknown", "tombstone", ("two_view_geometries",)
+        threshold, scorer = DEFAULT_THRESHOLD, "unknown"
+        mode, tables = "tombstone", ("two_view_geometries",)
     else:
-        threshold = float(run.info.get("threshold", 0.8))
+        threshold = float(run.info.get("threshold", DEFAULT_THRESHOLD))
         scorer = str(run.info.get("scorer", "unknown"))
         mode, tables = run.remove_mode, run.tables
         saved = saved_geometries(log, run.run_id, run.removed)

@@ -316,7 +316,7 @@ def draw_graphs(report: Report, out_dir: Path) -> list[tuple[str, str, tuple[int
         ids_by_name = {name: i for i, name in report.image_names.items()}
         ground = view.centres @ top_down_axes(view).T
         positions = {
-            ids_by_name[name]: (x, -y)
+            ids_by_name[name]: (x, y)
             for name, (x, y) in zip(view.names, ground, strict=True)
             if name in ids_by_name
         }
