@@ -165,6 +165,15 @@ def test_an_earlier_report_folder_may_be_written_again(synthetic, scores_file, t
     assert report_dir_problem(tmp_path / "report", synthetic.database) is None
 
 
+def test_the_writer_itself_never_writes_into_a_foreign_folder(synthetic, scores_file, tmp_path):
+    report = filter_run(synthetic.database, scores_file)
+    (tmp_path / "mine" / "pairs").mkdir(parents=True)
+    (tmp_path / "mine" / "pairs" / "keep.txt").write_text("mine", encoding="utf-8")
+    with pytest.raises(FileExistsError, match="not an earlier xdg-filter report"):
+        write_report(report, None, tmp_path / "mine")
+    assert (tmp_path / "mine" / "pairs" / "keep.txt").read_text(encoding="utf-8") == "mine"
+
+
 def test_the_report_command_refuses_the_database_as_output_with_exit_2(synthetic):
     result = xdg("report", synthetic.database, "--out", synthetic.database)
     assert result.exit_code == 2

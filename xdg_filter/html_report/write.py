@@ -115,6 +115,9 @@ def write_report(
     """
     out_dir = Path(out_dir)
     clock = time.perf_counter()
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / MARKER).exists():
+        # A safety net behind report_dir_problem: never clear pairs/ in someone else's folder.
+        raise FileExistsError(f"{out_dir}: not empty and not an earlier xdg-filter report")
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / MARKER).write_text("written by xdg-filter; safe to delete\n", encoding="utf-8")
     shutil.rmtree(out_dir / "pairs", ignore_errors=True)  # no stale picture survives
