@@ -43,12 +43,12 @@ or empty folder, or an earlier report.
 )
 @click.option(
     "--model",
-    type=click.Path(path_type=Path),
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
     help="The filtered models (a folder of 0/, 1/, ...). Default: sparse-xdg/ beside the database.",
 )
 @click.option(
     "--model-unfiltered",
-    type=click.Path(path_type=Path),
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
     help="The unfiltered models of --compare. Default: sparse-xdg-unfiltered/ beside the database.",
 )
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
