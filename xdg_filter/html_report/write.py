@@ -115,8 +115,11 @@ def write_report(
     """
     out_dir = Path(out_dir)
     clock = time.perf_counter()
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / MARKER).exists():
-        # A safety net behind report_dir_problem: never clear pairs/ in someone else's folder.
+    ours = ("pairs", "index.html", "report.json")
+    if any((out_dir / name).exists() for name in ours) and not (out_dir / MARKER).exists():
+        # A safety net behind report_dir_problem (which runs before the run, when the folder
+        # may not exist yet; --then-map may have put models in it since): never clear pairs/
+        # or overwrite an index.html that this writer did not write.
         raise FileExistsError(f"{out_dir}: not empty and not an earlier xdg-filter report")
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / MARKER).write_text("written by xdg-filter; safe to delete\n", encoding="utf-8")
