@@ -223,3 +223,36 @@ def test_the_report_command_takes_the_kept_pairs_scores_from_the_score_store(
     written = write_report(rebuilt.report, None, tmp_path / "again", notes=rebuilt.notes)
     html = written.index.read_text(encoding="utf-8")
     assert "\u03c4 sweep" in html and "Kept pairs closest to \u03c4 (24)" in html
+
+
+def test_a_dry_run_with_both_mappings_shows_both_models_and_edits_nothing(
+    synthetic, scores_file, tmp_path
+):
+    digest = file_hash(synthetic.database)
+    report = filter_run(
+        synthetic.database,
+        scores_file,
+        dry_run=True,
+        then_map=True,
+        compare=True,
+        output=tmp_path / "sparse",
+        num_threads=1,
+    )
+    written = write_report(report, None, tmp_path / "report")
+    assert file_hash(synthetic.database) == digest
+    html = written.index.read_text(encoding="utf-8")
+    assert "would remove" in html and 'id="models"' in html
+    for label in ("unfiltered", "filtered"):
+        assert (tmp_path / "report" / f"model-{label}-0.png").is_file()
+    assert (tmp_path / "report" / "graph-model.png").is_file()
+
+
+def test_the_reports_sweep_is_the_sweep_of_the_same_scores(synthetic, scores_file):
+    from xdg_filter.evaluate.sweep import DEFAULT_TAUS
+    from xdg_filter.html_report import sweep_of_report
+    from xdg_filter.pipeline import sweep
+
+    report = filter_run(synthetic.database, scores_file, dry_run=True)
+    scorer = make_scorer("file", ScorerOptions(scores=(scores_file,)))
+    _, expected = sweep(FilterOptions(database=synthetic.database), scorer, taus=DEFAULT_TAUS)
+    assert sweep_of_report(report) == expected
