@@ -27,13 +27,14 @@ from xdg_filter.scorers.geometric import GeometricScorer
 from xdg_filter.scorers.tracks import build_tracks, read_match_graph
 
 MAX_IMAGES = 4000  # the cues build dense (N, N) view graphs, as the scorer itself does
+MAX_PAIRS = 200_000  # reading every inlier again costs about what the scorer's reading did
 
 
 def geometric_evidence(
     geometries: PreEditGeometries, candidates: Sequence[CandidatePair]
 ) -> dict[int, str]:
     """pair_id -> one line of evidence, for every candidate ({} when too big to recompute)."""
-    if not candidates:
+    if not candidates or len(candidates) > MAX_PAIRS:
         return {}
     defaults = GeometricScorer()
     graph = read_match_graph(geometries, candidates)

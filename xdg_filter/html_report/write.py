@@ -149,6 +149,11 @@ def write_report(
         from xdg_filter.html_report.evidence import geometric_evidence
 
         evidence = geometric_evidence(geometries, report.listing.candidates)
+        if not evidence and report.listing.candidates:
+            notes.append(
+                "the geometric scorer's evidence per pair is not shown: the graph is too big "
+                "to read again for the report"
+            )
     written.seconds["read"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
