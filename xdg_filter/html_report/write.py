@@ -262,11 +262,15 @@ def draw_pairs(report, pairs, geometries, thumbs, out_dir, evidence) -> list[pag
         problems = sorted({t.problem for t in (thumbs[c.name1], thumbs[c.name2]) if t.problem})
         if not len(inliers):
             problems.append("no stored inliers to draw")
-        for name, image, (width, height) in ((c.name1, image1, size1), (c.name2, image2, size2)):
+        for image_name, image, (width, height) in (
+            (c.name1, image1, size1),
+            (c.name2, image2, size2),
+        ):
             if image is not None and (image.shape[1] > image.shape[0]) != (width > height):
                 problems.append(
-                    f"{name} is {'portrait' if width < height else 'landscape'} in the database's "
-                    "camera but not as a file (EXIF rotation?): its matches may be misdrawn"
+                    f"{image_name} is {'portrait' if width < height else 'landscape'} in the "
+                    "database's camera but not as a file (EXIF rotation?): its matches may be "
+                    "misdrawn"
                 )
         return page.PairCard(
             name,
