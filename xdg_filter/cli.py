@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from xdg_filter.cli_options import (
     threshold_option,
     xdg_model_options,
 )
+from xdg_filter.cli_report import report_command
 from xdg_filter.cli_train import train
 from xdg_filter.colmap.edit import RemoveMode
 from xdg_filter.colmap.mapping import MAPPERS
@@ -61,7 +63,8 @@ The summary goes to stderr; --json prints one JSON object on stdout. Exit codes:
 \b
 {exit_code_table()}
 
-Other commands: demo, evaluate pairs, evaluate model, weights (`xdg-filter COMMAND --help`).
+Other commands: demo, report, evaluate pairs, evaluate model, weights, train
+(`xdg-filter COMMAND --help`).
 """
 
 
@@ -221,6 +224,12 @@ def main() -> None:
     show_default=True,
     help="Seconds to wait for another process's write lock.",
 )
+@click.option(
+    "--report",
+    type=PATH,
+    metavar="REPORT_DIR",
+    help="Write an offline HTML report of every decision (REPORT_DIR/index.html, with the pairs drawn); works with --dry-run, --then-map, --compare and --sweep. `xdg-filter report` rebuilds it later.",
+)
 @json_option(help="Print the report as one JSON object on stdout.")
 @click.option("--verbose", "-v", is_flag=True, help="Show COLMAP's own logs.")
 @click.option(
@@ -286,7 +295,14 @@ def filter_handler(options: FilterOptions, make, *, quiet: bool, as_json: bool) 
 
 
 def sweep_handler(options: FilterOptions, make, *, quiet: bool, as_json: bool) -> None:
-    scorer_name, rows = sweep(options, make)
+    if options.report is not None:
+        # One scoring pass serves the table and the HTML report (a dry run: nothing edited).
+        from xdg_filter.html_report import sweep_of_report
+
+        report = run(dataclasses.replace(options, dry_run=True, then_map=False), make)
+        scorer_name, rows = report.scorer, sweep_of_report(report)
+    else:
+        scorer_name, rows = sweep(options, make)
     if not quiet:
         click.echo(
             f"xdg-filter: {options.database} ({scorer_name}): what each threshold would remove",
@@ -367,6 +383,8 @@ def check_usage(kw: dict) -> None:
         )
     if kw["force"] and not kw["do_undo"]:
         usage("--force only applies to --undo")
+    if kw["report"] is not None and (kw["do_undo"] or kw["shard"]):
+        usage("--report shows a filter run; it cannot be combined with --undo or --shard")
     if kw["overwrite"] and not kw["then_map"]:
         usage("--overwrite only applies to --then-map (the model folders in --output)")
     if kw["do_undo"] and (kw["then_map"] or kw["scores_out"] or kw["pairs_out"] or kw["graph_png"]):
@@ -379,6 +397,7 @@ main.add_command(evaluate)
 main.add_command(train)
 main.add_command(demo_command)
 main.add_command(weights_command)
+main.add_command(report_command)
 
 
 if __name__ == "__main__":

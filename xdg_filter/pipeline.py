@@ -70,6 +70,7 @@ class FilterOptions:
     # Files the scorer reads (--scores) and the score store it writes: never outputs.
     reads: tuple[Path, ...] = ()
     score_store: Path | None = None
+    report: Path | None = None  # the HTML report folder (REPORT/index.html)
 
     def __post_init__(self) -> None:
         self.database = Path(self.database)
@@ -108,6 +109,8 @@ def planned_outputs(options: FilterOptions) -> list[Output]:
         outputs.append(Output("--graph-png", Path(options.graph_png), suffixes=PICTURE_SUFFIXES))
     if options.score_store is not None:
         outputs.append(Output("--score-cache", Path(options.score_store), sqlite=True))
+    if options.report is not None:
+        outputs.append(Output("--report", Path(options.report), folder=True))
     if options.then_map:
         outputs.append(Output("--output", options.map_output, folder=True))
         if options.compare:
@@ -119,6 +122,15 @@ def check_run_outputs(options: FilterOptions) -> None:
     """Refuse (exit 2) before anything is scored any output that is unsafe or unwritable."""
     protected = protected_files(options.database, None, options.reads)
     check_outputs(planned_outputs(options), protected)
+    if options.report is not None:
+        from xdg_filter.html_report import report_dir_problem
+
+        files = [options.score_store, options.scores_out, options.graph_png, *options.reads]
+        problem = report_dir_problem(
+            options.report, options.database, options.images, [p for p in files if p]
+        )
+        if problem:
+            raise UsageError(problem)
     if options.then_map:
         check_model_output(options.map_output, options.overwrite)
         if options.compare:
@@ -404,7 +416,7 @@ def run(
     warnings = [*decision.warnings, *output_warnings, *mapped.warnings]
     if listed.note:
         warnings.append(listed.note)
-    return Report(
+    report = Report(
         database=options.database,
         scorer=scored.scorer,
         threshold=options.threshold,
@@ -429,6 +441,21 @@ def run(
         scorer_details=scored.details,
         mapping_error=mapped.error,
     )
+    if options.report is not None:
+        write_html_report(report, options.images, Path(options.report))
+    return report
+
+
+def write_html_report(report: Report, images: Path | None, folder: Path) -> None:
+    """The offline HTML report, last: a failure to write it is a warning, the run stands."""
+    from xdg_filter.html_report import sweep_of_report, write_report
+
+    report.outputs["report"] = str(folder / "index.html")
+    try:
+        write_report(report, images, folder, sweep_rows=sweep_of_report(report))
+    except OSError as err:
+        del report.outputs["report"]
+        report.warnings.append(f"the HTML report could not be written to {folder}: {err}")
 
 
 def interrupted_message(options: FilterOptions, edit: EditResult | None) -> str:
