@@ -14,9 +14,9 @@ from clirun import xdg, xdg_json
 from synthetic import file_hash
 
 from xdg_filter.colmap.database import ColmapDatabase
-from xdg_filter.distributed import shard_of
 from xdg_filter.errors import ExitCode
 from xdg_filter.graph import images_on_several_parts, partition_pairs
+from xdg_filter.scorers.shard import shard_of
 
 RESOLUTION = 56  # 4 x 4 patches: the mechanics, not the model, are under test
 

@@ -27,7 +27,7 @@ from xdg_filter.cli_train import train
 from xdg_filter.colmap.edit import RemoveMode
 from xdg_filter.colmap.mapping import MAPPERS
 from xdg_filter.defaults import DEFAULT_LOCK_TIMEOUT, DEFAULT_THRESHOLD
-from xdg_filter.distributed import DistributedScorer, ShardSpec, Worker
+from xdg_filter.distributed import DistributedScorer, Worker
 from xdg_filter.errors import Interrupted, MappingError, XdgFilterError, exit_code_table
 from xdg_filter.evaluate.sweep import format_sweep_table
 from xdg_filter.pipeline import (
@@ -39,6 +39,7 @@ from xdg_filter.pipeline import (
     undo,
 )
 from xdg_filter.scorers import ScorerOptions, make_scorer
+from xdg_filter.scorers.shard import ShardSpec
 
 FILTER_HELP = f"""Remove doppelganger pairs from a COLMAP database before mapping.
 

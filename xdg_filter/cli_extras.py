@@ -107,7 +107,7 @@ def weights_command(weights, download) -> None:
 
     Order: --weights PATH, then $XDG_FILTER_WEIGHTS, then ~/.cache/xdg-filter/xdg.pth.
     """
-    from xdg_filter.model.weights import describe_weights, download_weights
+    from xdg_filter.weights import describe_weights, download_weights
 
     try:
         if download:

@@ -13,27 +13,44 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def node_labels(num_nodes: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Component label (the smallest node id) of every node, by hooking and pointer jumping.
+
+    Each round hooks the larger root of every unfinished edge onto the smaller one, then
+    compresses paths fully; edges inside one component drop out. Rounds are O(live edges), and
+    the live edges shrink geometrically in practice, so the total is about linear.
+    Deterministic: the result (smallest id per component) does not depend on edge order.
+    """
+    parent = np.arange(num_nodes, dtype=np.int64)
+    while u.size:
+        ru, rv = parent[u], parent[v]
+        live = ru != rv
+        if not live.any():
+            break
+        u, v, ru, rv = u[live], v[live], ru[live], rv[live]
+        low, high = np.minimum(ru, rv), np.maximum(ru, rv)
+        # Any one of several writes to parent[high] wins; all point lower, so no cycle forms.
+        parent[high] = low
+        while True:
+            grand = parent[parent]
+            if np.array_equal(grand, parent):
+                break
+            parent = grand
+    # Hooking onto an arbitrary smaller root can leave a component's label above its minimum
+    # id only if the minimum was hooked; it never is (it has nothing lower), so label = min.
+    return parent
+
+
 def component_labels(image_ids: Sequence[int], edges: Iterable[tuple[int, int]]) -> np.ndarray:
     """Label each image in ``image_ids`` with its connected component (labels 0..C-1).
 
-    Union-find with path halving over the edges; edges whose images are not in ``image_ids``
-    are an error (a pair that names an unknown image is a corrupt database, not a node to add).
+    Edges whose images are not in ``image_ids`` are an error (a pair that names an unknown
+    image is a corrupt database, not a node to add).
     """
     ids = np.asarray(image_ids, dtype=np.int64)
     index = {int(i): k for k, i in enumerate(ids)}
-    parent = np.arange(len(ids))
-
-    def find(k: int) -> int:
-        while parent[k] != k:
-            parent[k] = parent[parent[k]]
-            k = parent[k]
-        return k
-
-    for a, b in edges:
-        ra, rb = find(index[int(a)]), find(index[int(b)])
-        if ra != rb:
-            parent[max(ra, rb)] = min(ra, rb)
-    roots = np.array([find(k) for k in range(len(ids))], dtype=np.int64)
+    pairs = np.array([(index[int(a)], index[int(b)]) for a, b in edges], np.int64).reshape(-1, 2)
+    roots = node_labels(len(ids), pairs[:, 0], pairs[:, 1])
     _, labels = np.unique(roots, return_inverse=True)
     return labels
 
@@ -86,6 +103,15 @@ def splits(before: Components, after: Components) -> list[tuple[int, list[int]]]
         if len(pieces) > 1:
             broken.append((index, sorted(pieces.values(), reverse=True)))
     return broken
+
+
+def split_warnings(before: Components, after: Components) -> list[str]:
+    """What the report says of each component that filtering breaks apart."""
+    return [
+        f"filtering splits a connected component of {sum(pieces)} images into "
+        f"{' + '.join(map(str, pieces))}; the mapper will build separate models"
+        for _, pieces in splits(before, after)
+    ]
 
 
 def locality_order(nodes: Iterable[Hashable], edges: Iterable[tuple[Hashable, Hashable]]) -> list:

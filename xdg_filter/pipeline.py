@@ -35,7 +35,7 @@ from xdg_filter.colmap.mapping import (
 from xdg_filter.defaults import DEFAULT_LOCK_TIMEOUT, DEFAULT_MIN_INLIERS, DEFAULT_THRESHOLD
 from xdg_filter.errors import ImageError, Interrupted, MappingError, ScoresError, UsageError
 from xdg_filter.faults import pause_point
-from xdg_filter.graph import Components, connected_components, splits
+from xdg_filter.graph import Components, connected_components, split_warnings
 from xdg_filter.outputs import PICTURE_SUFFIXES, Output, check_outputs, protected_files
 from xdg_filter.report import Report
 from xdg_filter.scorers.base import PairScores, Scorer, ScoringInputs
@@ -204,12 +204,7 @@ def decide(listed: Listed, p_match: dict[int, float], threshold: float) -> Decis
     after = connected_components(
         nodes, [(c.image_id1, c.image_id2) for c in candidates if c.pair_id not in removed_ids]
     )
-    warnings = [
-        f"filtering splits a connected component of {sum(pieces)} images into "
-        f"{' + '.join(map(str, pieces))}; the mapper will build separate models"
-        for _, pieces in splits(before, after)
-    ]
-    return Decision(removed, before, after, warnings)
+    return Decision(removed, before, after, split_warnings(before, after))
 
 
 def removed_pairs(candidates: Sequence[CandidatePair], p_match: dict[int, float], threshold: float):
@@ -540,8 +535,8 @@ def score_shard(options: FilterOptions, scorer: Scorer, shard, scores_out: Path)
     The file's first line records the shard and the candidate set, so that applying the
     merged shards detects a missing, doubled or stale slice.
     """
-    from xdg_filter.distributed import ShardScorer
     from xdg_filter.outputs import write_atomic
+    from xdg_filter.scorers.shard import ShardScorer
 
     check_outputs(
         [Output("--scores-out", Path(scores_out))],

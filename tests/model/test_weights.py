@@ -12,17 +12,17 @@ from random_models import randomise_
 
 from xdg_filter.errors import WeightsError
 from xdg_filter.model.da3 import DA3Backbone
-from xdg_filter.model.weights import (
+from xdg_filter.model.weights import read_checkpoint
+from xdg_filter.model.xdg import XDGClassifier, XDGConfig
+from xdg_filter.weights import (
     HF_REPO_ID,
     WEIGHTS_ENV,
     default_cache_path,
     describe_weights,
     download_weights,
     find_weights,
-    read_checkpoint,
     resolve_weights,
 )
-from xdg_filter.model.xdg import XDGClassifier, XDGConfig
 
 
 @pytest.fixture(scope="module")

@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 
 from xdg_filter.colmap.database import ColmapDatabase
+from xdg_filter.graph import node_labels
 from xdg_filter.pipeline import FilterOptions, run
 from xdg_filter.scorers.base import ScoringInputs
 from xdg_filter.scorers.cues import consistent_inliers, diffuse, local_inliers
 from xdg_filter.scorers.geometric import GeometricScorer, agreement_to_p
-from xdg_filter.scorers.tracks import build_tracks, connected_components, read_match_graph
+from xdg_filter.scorers.tracks import build_tracks, read_match_graph
 
 
 def _inputs(database, keep=lambda c: True) -> ScoringInputs:
@@ -142,7 +143,7 @@ def test_a_pair_whose_inliers_are_missing_is_still_scored(synthetic, tmp_path):
 def test_union_find_labels_every_component_by_its_smallest_node():
     u = np.array([5, 3, 9, 1, 7], dtype=np.int64)
     v = np.array([3, 1, 8, 0, 7], dtype=np.int64)
-    labels = connected_components(10, u, v)
+    labels = node_labels(10, u, v)
     assert labels.tolist() == [0, 0, 2, 0, 4, 0, 6, 7, 8, 8]
 
 

@@ -29,7 +29,7 @@ from xdg_filter.colmap.database import (
 from xdg_filter.colmap.edit import EditResult, undo_log_path
 from xdg_filter.colmap.mapping import MappingResult, ModelSummary
 from xdg_filter.errors import DatabaseError
-from xdg_filter.graph import connected_components, splits
+from xdg_filter.graph import connected_components, split_warnings
 from xdg_filter.html_report.sources import (
     count_runs,
     latest_applied_run,
@@ -196,11 +196,7 @@ def rebuild_report(
         edit=edit,
         scorer_note="" if run is None else f"run {run.run_id} of {run.created}",
     )
-    for _, pieces in splits(before, after):
-        report.warnings.append(
-            f"filtering splits a connected component of {sum(pieces)} images into "
-            f"{' + '.join(map(str, pieces))}; the mapper will build separate models"
-        )
+    report.warnings.extend(split_warnings(before, after))
     default_models = database.parent / "sparse-xdg"
     for attribute, given, default in (
         ("mapping", models, default_models),

@@ -23,9 +23,10 @@ import numpy as np
 
 from xdg_filter.colmap.database import (
     MAX_IMAGE_ID,
+    Reader,
     TwoViewGeometryRow,
     blob_array,
-    connect,
+    open_read_only,
 )
 
 BATCH = 500  # pair ids per IN (...) query: well under SQLite's 32766 host parameters
@@ -33,11 +34,11 @@ BATCH = 500  # pair ids per IN (...) query: well under SQLite's 32766 host param
 
 @contextlib.contextmanager
 def read_only(path: Path) -> Iterator[sqlite3.Connection]:
-    connection = connect(Path(path), writable=False, lock_timeout=5.0)
+    reader = open_read_only(Path(path), lock_timeout=5.0)
     try:
-        yield connection
+        yield reader.connection
     finally:
-        connection.close()
+        reader.close()
 
 
 def _batches(ids: Iterable[int]) -> Iterator[list[int]]:
@@ -185,15 +186,17 @@ class Keypoints:
         self.database, self.cache_images = Path(database), cache_images
         self._cache: dict[int, np.ndarray] = {}
         self._conn: sqlite3.Connection | None = None
+        self._reader: Reader | None = None
 
     def __enter__(self) -> Keypoints:
-        self._conn = connect(self.database, writable=False, lock_timeout=5.0)
+        self._reader = open_read_only(self.database, lock_timeout=5.0)
+        self._conn = self._reader.connection
         return self
 
     def __exit__(self, *exc) -> None:
-        if self._conn is not None:
-            self._conn.close()
-            self._conn = None
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = self._conn = None
 
     def __getitem__(self, image_id: int) -> np.ndarray:
         """(N, 2) float32 x, y in pixels (COLMAP's convention: pixel centres at +0.5)."""

@@ -1,18 +1,13 @@
 """The XDG classifier in pure torch: DA3 backbone + LoRA + camera-token head, and its weights.
 
-Knows nothing of COLMAP: images in, p(match) out.
+Knows nothing of COLMAP: images in, p(match) out. Finding the weights on disk is
+:mod:`xdg_filter.weights`.
 """
 
 from xdg_filter.model.da3 import DA3_CONFIGS, DA3Backbone, DA3Config
 from xdg_filter.model.lora import LoRALinear, inject_lora, merge_lora
 from xdg_filter.model.preprocess import DEFAULT_RESOLUTION, check_resolution, load_image
-from xdg_filter.model.weights import (
-    describe_weights,
-    download_weights,
-    find_weights,
-    read_checkpoint,
-    resolve_weights,
-)
+from xdg_filter.model.weights import read_checkpoint
 from xdg_filter.model.xdg import XDGClassifier, XDGConfig, autocast_dtype, resolve_device
 
 __all__ = [
@@ -25,13 +20,9 @@ __all__ = [
     "XDGConfig",
     "autocast_dtype",
     "check_resolution",
-    "describe_weights",
-    "download_weights",
-    "find_weights",
     "inject_lora",
     "load_image",
     "merge_lora",
     "read_checkpoint",
     "resolve_device",
-    "resolve_weights",
 ]

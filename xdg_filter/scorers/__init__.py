@@ -55,7 +55,7 @@ def make_scorer(name: str, options: ScorerOptions) -> Scorer:
 
 
 def xdg_weights_found(options: ScorerOptions) -> bool:
-    from xdg_filter.model.weights import find_weights
+    from xdg_filter.weights import find_weights
 
     return find_weights(options.weights) is not None
 

@@ -164,7 +164,7 @@ def shorten(items: Sequence[str], limit: int = 10) -> str:
 
 def read_shard_header(path: Path, text: str) -> tuple[int, int, int, str] | None:
     """(K, N, candidates, fingerprint) of a file written by ``--shard K/N``, else None."""
-    from xdg_filter.distributed import SHARD_HEADER
+    from xdg_filter.scorers.shard import SHARD_HEADER
 
     first = text.split("\n", 1)[0].strip()
     if not first.startswith(SHARD_HEADER):
@@ -182,7 +182,7 @@ def check_shards(
     paths: Sequence[Path], texts: Sequence[str], candidates: Sequence[CandidatePair]
 ) -> None:
     """Shard files must be exactly 1..N of one split of these very candidates."""
-    from xdg_filter.distributed import candidates_fingerprint
+    from xdg_filter.scorers.shard import candidates_fingerprint
 
     # A path given twice counts twice.
     headers = [

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from xdg_filter.colmap.database import CandidatePair, ColmapDatabase
+from xdg_filter.graph import node_labels
 
 
 @dataclass(frozen=True)
@@ -98,34 +99,6 @@ def read_match_graph(database: ColmapDatabase, candidates: Sequence[CandidatePai
     )
 
 
-def connected_components(num_nodes: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Component label (the smallest node id) of every node, by hooking and pointer jumping.
-
-    Each round hooks the larger root of every unfinished edge onto the smaller one, then
-    compresses paths fully; edges inside one component drop out. Rounds are O(live edges), and
-    the live edges shrink geometrically in practice, so the total is about linear.
-    Deterministic: the result (smallest id per component) does not depend on edge order.
-    """
-    parent = np.arange(num_nodes, dtype=np.int64)
-    while u.size:
-        ru, rv = parent[u], parent[v]
-        live = ru != rv
-        if not live.any():
-            break
-        u, v, ru, rv = u[live], v[live], ru[live], rv[live]
-        low, high = np.minimum(ru, rv), np.maximum(ru, rv)
-        # Any one of several writes to parent[high] wins; all point lower, so no cycle forms.
-        parent[high] = low
-        while True:
-            grand = parent[parent]
-            if np.array_equal(grand, parent):
-                break
-            parent = grand
-    # Hooking onto an arbitrary smaller root can leave a component's label above its minimum
-    # id only if the minimum was hooked; it never is (it has nothing lower), so label = min.
-    return parent
-
-
 @dataclass(frozen=True)
 class Tracks:
     """Tracks and who sees them: ``track_of_match`` and (image, track) observations."""
@@ -139,7 +112,7 @@ class Tracks:
 
 def build_tracks(graph: MatchGraph) -> Tracks:
     num_features = graph.feature_image.size
-    label = connected_components(num_features, graph.feature1, graph.feature2)
+    label = node_labels(num_features, graph.feature1, graph.feature2)
     used = np.zeros(num_features, dtype=bool)
     used[graph.feature1] = True
     used[graph.feature2] = True

@@ -29,9 +29,9 @@ from xdg_filter.engine.score_store import (
 )
 from xdg_filter.errors import ImageError, UsageError, WeightsError
 from xdg_filter.model.preprocess import DEFAULT_RESOLUTION, check_resolution, load_image
-from xdg_filter.model.weights import find_weights, how_to_get_weights, resolve_weights
 from xdg_filter.model.xdg import XDGClassifier, autocast_dtype, resolve_device
 from xdg_filter.scorers.base import PairScores, ScoringInputs
+from xdg_filter.weights import find_weights, how_to_get_weights, resolve_weights
 
 
 class XDGScorer:

@@ -8,34 +8,12 @@ only rank 0 write files. Without torchrun every function here is a no-op.
 
 from __future__ import annotations
 
-import os
-from dataclasses import dataclass
-
 import torch
 import torch.distributed as dist
 
+from xdg_filter.launch import Processes, from_environment
 
-@dataclass(frozen=True)
-class Processes:
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1
-
-
-def from_environment() -> Processes:
-    """The torchrun layout, or a single process when WORLD_SIZE is unset or 1."""
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    if world_size <= 1:
-        return Processes()
-    return Processes(int(os.environ["RANK"]), world_size, int(os.environ.get("LOCAL_RANK", "0")))
+__all__ = ["Processes", "barrier", "from_environment", "setup", "teardown"]
 
 
 def setup(processes: Processes, device: torch.device) -> torch.device:
