@@ -346,3 +346,18 @@ def test_the_readme_exit_code_table_is_the_generated_one():
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
     assert exit_code_table(markdown=True) in readme
+
+
+def test_the_readme_python_example_runs(synthetic, tmp_path, monkeypatch):
+    import re
+    import shutil
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    section = readme[readme.index("### From Python") :]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    shutil.copy(synthetic.database, tmp_path / "db.db")
+    (tmp_path / "images").mkdir()
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "README.md", "exec"), {})
+    assert (tmp_path / "db.db.xdg-undo.sqlite").exists()

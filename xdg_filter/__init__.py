@@ -1,7 +1,7 @@
 """xdg-filter: remove doppelganger pairs from a COLMAP match graph before mapping.
 
-The public API: :func:`filter_database` (one filter run), :func:`undo`, the scorers, and
-``XDGClassifier`` (the pure-torch model).
+The public API: :func:`filter_database` (one filter run), :func:`undo`, the scorers
+(:func:`make_scorer`), and ``XDGClassifier`` (the pure-torch network).
 """
 
 from __future__ import annotations
@@ -11,7 +11,14 @@ __version__ = "0.1.0"
 from xdg_filter.colmap.edit import RemoveMode  # noqa: E402
 from xdg_filter.pipeline import FilterOptions, undo  # noqa: E402
 from xdg_filter.pipeline import run as filter_database  # noqa: E402
-from xdg_filter.scorers import FileScorer, PairScores, Scorer, ScoringInputs  # noqa: E402
+from xdg_filter.scorers import (  # noqa: E402
+    FileScorer,
+    PairScores,
+    Scorer,
+    ScorerOptions,
+    ScoringInputs,
+    make_scorer,
+)
 
 
 def __getattr__(name: str):
@@ -32,6 +39,8 @@ __all__ = [
     "FileScorer",
     "PairScores",
     "Scorer",
+    "ScorerOptions",
     "ScoringInputs",
+    "make_scorer",
     "__version__",
 ]

@@ -1,7 +1,8 @@
 """Fault injection for the tests that prove crash safety: a real ``kill -9`` at a named point.
 
 Only tests set ``XDG_FILTER_FAULT=<point>`` (and, under torchrun, ``XDG_FILTER_FAULT_RANK=<rank>``
-to kill one worker only). Unset, a fault point costs one dictionary lookup.
+to kill one worker only). Unset, a fault point costs one dictionary lookup. It ships in the
+package because the points sit in the edit's own code path, which the tests must run as is.
 """
 
 from __future__ import annotations
