@@ -297,3 +297,16 @@ def test_ctrl_c_while_mapping_after_the_edit_says_the_edit_committed(
     assert "not edited" not in stderr and "unchanged" not in stderr
     result = xdg_process(synthetic.database, "--undo")
     assert result.returncode == 0 and "restored 4 pair(s)" in result.stderr
+
+
+def test_a_full_disk_during_the_edit_is_a_clean_error_and_nothing_is_edited(synthetic, scores_file):
+    before = row_hashes(synthetic.database)
+    result = subprocess.run(
+        [sys.executable, "-m", "xdg_filter", str(synthetic.database), "--scores", str(scores_file)],
+        capture_output=True, text=True, preexec_fn=limit_file_size(40_000), timeout=120,
+    )  # fmt: skip
+    assert result.returncode == ExitCode.OUTPUT, result.stderr
+    assert "disk full" in result.stderr and "Traceback" not in result.stderr
+    assert row_hashes(synthetic.database) == before
+    assert xdg(synthetic.database, "--undo").exit_code == ExitCode.UNDO  # nothing to undo
+    assert xdg(synthetic.database, "--scores", scores_file, "-q").exit_code == 0  # room again

@@ -118,6 +118,12 @@ class OutputError(XdgFilterError):
     code = ExitCode.OUTPUT
 
 
+class DiskFull(OutputError, DatabaseError):
+    """SQLite could not grow the database or the undo log; the transaction rolled back."""
+
+    code = ExitCode.OUTPUT
+
+
 class Interrupted(XdgFilterError):
     """Ctrl-C; the message says exactly what had been committed."""
 

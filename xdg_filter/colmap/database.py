@@ -29,6 +29,7 @@ from xdg_filter.errors import (
     DatabaseLocked,
     DatabaseMissing,
     DatabaseReadOnly,
+    DiskFull,
     NotColmap,
     NotSqlite,
 )
@@ -552,7 +553,12 @@ def classify_sqlite_error(err: sqlite3.Error, path: Path) -> DatabaseError:
             f"{path}: not a valid SQLite database ({text}); restore it from a backup, or "
             "try `sqlite3 DATABASE .recover`"
         )
-    if "disk I/O" in text or "unable to open" in text:
+    if "full" in text or "disk I/O" in text:
+        return DiskFull(
+            f"{path}: SQLite could not write ({text}): is the disk full? The transaction was "
+            "rolled back, so the database is as it was. Free some space and run again"
+        )
+    if "unable to open" in text:
         return NotSqlite(f"{path}: cannot read the database ({text})")
     return NotColmap(f"{path}: SQLite error: {text}")
 

@@ -34,7 +34,7 @@ from enum import Enum
 from pathlib import Path
 
 from xdg_filter.colmap.database import CONFIG_DEGENERATE, ColmapDatabase, is_read_only
-from xdg_filter.errors import UndoError
+from xdg_filter.errors import DiskFull, UndoError
 
 UNDO_SUFFIX = ".xdg-undo.sqlite"
 LOCK_SUFFIX = ".xdg-undo.lock"
@@ -141,6 +141,11 @@ class UndoLog:
             log.conn.execute("SELECT count(*) FROM undo.sqlite_master").fetchone()
         except sqlite3.DatabaseError as err:
             log.detach()
+            if "full" in str(err) or "disk I/O" in str(err):
+                raise DiskFull(
+                    f"{path}: cannot write the undo log ({err}): is the disk full? Nothing was "
+                    "edited"
+                ) from err
             raise UndoError(
                 f"{path}: the undo log cannot be read ({err}); nothing was changed. Move it "
                 "aside to start a new one (it holds the rows of earlier runs)"
