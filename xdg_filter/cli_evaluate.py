@@ -9,6 +9,14 @@ from pathlib import Path
 import click
 
 from xdg_filter.cli_common import fail
+from xdg_filter.cli_options import (
+    images_option,
+    json_option,
+    min_inliers_option,
+    scorer_option,
+    threshold_option,
+    xdg_model_options,
+)
 from xdg_filter.errors import XdgFilterError
 from xdg_filter.evaluate import (
     draw_pair_evaluation,
@@ -20,8 +28,8 @@ from xdg_filter.evaluate import (
     read_scores_tsv,
     scores_by_name,
 )
-from xdg_filter.pipeline import DEFAULT_MIN_INLIERS, DEFAULT_THRESHOLD, check_image_folder
-from xdg_filter.scorers import SCORER_NAMES, ScorerOptions, ScoringInputs, make_scorer
+from xdg_filter.pipeline import check_image_folder
+from xdg_filter.scorers import ScorerOptions, ScoringInputs, make_scorer
 
 
 @click.group("evaluate")
@@ -42,35 +50,17 @@ def evaluate() -> None:
     type=click.Path(path_type=Path),
     help="Score the labelled pairs that are candidates of this COLMAP database with --scorer instead of reading --scores.",
 )
-@click.option("--images", type=click.Path(path_type=Path), help="Image folder of --database.")
-@click.option("--scorer", type=click.Choice(SCORER_NAMES), default="auto", show_default=True)
-@click.option("--weights", type=click.Path(path_type=Path), help="XDG checkpoint for --scorer xdg.")
-@click.option("--device", default="auto", show_default=True)
-@click.option(
-    "--resolution",
-    type=click.IntRange(14),
-    default=560,
-    show_default=True,
-    help="XDG input size (a multiple of 14).",
-)
-@click.option("--batch-size", type=click.IntRange(1), help="XDG pairs per forward pass.")
-@click.option(
-    "--min-inliers", type=click.IntRange(1), default=DEFAULT_MIN_INLIERS, show_default=True
-)
-@click.option(
-    "--threshold",
-    "-t",
-    type=click.FloatRange(0, 1),
-    default=DEFAULT_THRESHOLD,
-    show_default=True,
-    help="tau for the confusion counts (removed iff p < tau).",
-)
+@images_option(help="Image folder of --database.")
+@scorer_option()
+@xdg_model_options
+@min_inliers_option()
+@threshold_option(help="tau for the confusion counts (removed iff p < tau).")
 @click.option(
     "--plot",
     type=click.Path(path_type=Path),
     help="Draw the precision-recall curve and the score histogram by label (PNG).",
 )
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
+@json_option()
 def evaluate_pairs_command(
     labels,
     scores_path,
@@ -79,8 +69,9 @@ def evaluate_pairs_command(
     scorer,
     weights,
     device,
-    resolution,
     batch_size,
+    resolution,
+    dtype,
     min_inliers,
     threshold,
     plot,
@@ -102,6 +93,7 @@ def evaluate_pairs_command(
                 device=device,
                 resolution=resolution,
                 batch_size=batch_size,
+                dtype=dtype,
                 no_score_cache=True,  # ms_per_pair must time the model, not the store
             )
             scores, seconds, timed = score_labelled_pairs(
@@ -163,7 +155,7 @@ def score_labelled_pairs(labelled, database, images, scorer_name, options, min_i
     type=click.Path(path_type=Path),
     help="A model folder, or a folder of numbered models (sparse/0, sparse/1, ...).",
 )
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")
+@json_option()
 def evaluate_model_command(gt, model, as_json):
     """Pose AUC@3/5/10/30 over all ground-truth image pairs, and registered images per model.
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from xdg_filter.cli_common import fail
+from xdg_filter.cli_options import device_option, json_option, resolution_option
 from xdg_filter.errors import XdgFilterError
 from xdg_filter.model.xdg import resolve_device
 from xdg_filter.train import (
@@ -118,11 +119,8 @@ def _sources(specs, roots, lists, what: str) -> list[PairSource]:
     show_default=True,
     help="Pairs per step per process.",
 )
-@click.option(
-    "--resolution",
-    type=click.IntRange(14),
+@resolution_option(
     default=Recipe.resolution,
-    show_default=True,
     help="Scales the batch sizes (560 = the paper's); also the square validation size.",
 )
 @click.option(
@@ -133,7 +131,7 @@ def _sources(specs, roots, lists, what: str) -> list[PairSource]:
     is_flag=True,
     help="Continue the run in --out after its last epoch (same pairs, recipe; --epochs may grow).",
 )
-@click.option("--device", default="auto", show_default=True)
+@device_option()
 @click.option("--seed", type=int, default=Recipe.seed, show_default=True)
 @click.option(
     "--workers",
@@ -142,9 +140,7 @@ def _sources(specs, roots, lists, what: str) -> list[PairSource]:
     show_default="min(4, CPU cores)",
     help="Image-loading processes.",
 )
-@click.option(
-    "--json", "as_json", is_flag=True, help="Print the run summary as one JSON object on stdout."
-)
+@json_option(help="Print the run summary as one JSON object on stdout.")
 def train(
     train_specs, train_roots, train_lists, val_specs, val_roots, val_lists, init, backbone,
     epochs, lr, batch_size, resolution, out_dir, resume, device, seed, workers, as_json,

@@ -7,6 +7,7 @@ the file with its own SQLite (notes §1.6).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import shutil
@@ -36,6 +37,18 @@ class ModelSummary:
     mean_reprojection_error: float
     image_names: tuple[str, ...]
     path: Path
+
+    @classmethod
+    def of(cls, reconstruction, path: Path) -> ModelSummary:
+        """The summary of a ``pycolmap.Reconstruction`` stored at ``path``."""
+        rec = reconstruction
+        return cls(
+            registered=rec.num_reg_images(),
+            points=rec.num_points3D(),
+            mean_reprojection_error=float(rec.compute_mean_reprojection_error()),
+            image_names=tuple(sorted(rec.image(i).name for i in rec.reg_image_ids())),
+            path=Path(path),
+        )
 
     def to_json(self) -> dict:
         return {
@@ -249,16 +262,7 @@ def run_mapping(
             images_total=images_total,
         )
         install_models(Path(staging), output, overwrite)
-    models = tuple(
-        ModelSummary(
-            m.registered,
-            m.points,
-            m.mean_reprojection_error,
-            m.image_names,
-            output / m.path.name,
-        )
-        for m in result.models
-    )
+    models = tuple(dataclasses.replace(m, path=output / m.path.name) for m in result.models)
     return MappingResult(mapper, models, images_total, output, result.seconds)
 
 
@@ -315,17 +319,6 @@ def map_into(
         except (RuntimeError, ValueError) as err:
             raise MappingError(f"the {mapper} mapper failed on {database}: {err}") from err
     seconds = time.perf_counter() - start
-    summaries = []
-    for index, rec in sorted(models.items()):
-        names = tuple(sorted(rec.image(i).name for i in rec.reg_image_ids()))
-        summaries.append(
-            ModelSummary(
-                registered=rec.num_reg_images(),
-                points=rec.num_points3D(),
-                mean_reprojection_error=float(rec.compute_mean_reprojection_error()),
-                image_names=names,
-                path=output / str(index),
-            )
-        )
+    summaries = [ModelSummary.of(rec, output / str(k)) for k, rec in sorted(models.items())]
     summaries.sort(key=lambda m: -m.registered)
     return MappingResult(mapper, tuple(summaries), images_total, output, seconds)

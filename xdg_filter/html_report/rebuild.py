@@ -234,15 +234,6 @@ def summarise_models(folder: Path, images_total: int) -> MappingResult | None:
         models = read_models(folder)
     except EvaluationError:
         return None
-    summaries = [
-        ModelSummary(
-            registered=rec.num_reg_images(),
-            points=rec.num_points3D(),
-            mean_reprojection_error=float(rec.compute_mean_reprojection_error()),
-            image_names=tuple(sorted(rec.image(i).name for i in rec.reg_image_ids())),
-            path=Path(path),
-        )
-        for path, rec in models
-    ]
+    summaries = [ModelSummary.of(rec, path) for path, rec in models]
     summaries.sort(key=lambda m: -m.registered)
     return MappingResult("unknown", tuple(summaries), images_total, Path(folder), 0.0)
