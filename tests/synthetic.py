@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pycolmap
 
-from xdg_filter.colmap.database import open_read_only
+from xdg_filter.colmap.sqlite_files import open_read_only
 
 
 @dataclass(frozen=True)

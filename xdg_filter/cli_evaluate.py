@@ -28,8 +28,8 @@ from xdg_filter.evaluate import (
     read_scores_tsv,
     scores_by_name,
 )
-from xdg_filter.pipeline import check_image_folder
 from xdg_filter.scorers import ScorerOptions, ScoringInputs, make_scorer
+from xdg_filter.steps import check_image_folder
 
 
 @click.group("evaluate")

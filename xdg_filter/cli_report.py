@@ -54,7 +54,7 @@ or empty folder, or an earlier report.
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
 def report_command(database, images, out, score_cache, model, model_unfiltered, quiet) -> None:
     from xdg_filter.html_report import rebuild_report, report_dir_problem, write_report
-    from xdg_filter.pipeline import check_image_folder
+    from xdg_filter.steps import check_image_folder
 
     protected = [score_cache] if score_cache is not None else []
     problem = report_dir_problem(out, database, images, protected, option="--out")

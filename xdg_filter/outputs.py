@@ -21,7 +21,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from xdg_filter.colmap.database import side_files
+from xdg_filter.colmap.sqlite_files import side_files
 from xdg_filter.colmap.undo_log import lock_path, undo_log_path
 from xdg_filter.errors import OutputError, UsageError
 

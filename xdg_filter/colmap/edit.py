@@ -24,12 +24,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from xdg_filter.colmap.database import (
-    CONFIG_DEGENERATE,
-    CandidatePair,
-    ColmapDatabase,
-    classify_sqlite_error,
-)
+from xdg_filter.colmap.database import CONFIG_DEGENERATE, CandidatePair, ColmapDatabase
+from xdg_filter.colmap.sqlite_files import classify_sqlite_error
 from xdg_filter.colmap.undo_log import (
     EDITED_TABLES,
     UNDO_SUFFIX,

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from xdg_filter.colmap.database import open_read_only
+from xdg_filter.colmap.sqlite_files import open_read_only
 from xdg_filter.errors import MappingError, UsageError
 
 MAPPERS = ("incremental", "global")

@@ -33,7 +33,8 @@ from collections.abc import Iterable, Sequence
 from enum import Enum
 from pathlib import Path
 
-from xdg_filter.colmap.database import CONFIG_DEGENERATE, ColmapDatabase, is_read_only
+from xdg_filter.colmap.database import CONFIG_DEGENERATE, ColmapDatabase
+from xdg_filter.colmap.sqlite_files import is_read_only
 from xdg_filter.errors import DiskFull, UndoError
 
 UNDO_SUFFIX = ".xdg-undo.sqlite"

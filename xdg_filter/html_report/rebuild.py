@@ -28,6 +28,7 @@ from xdg_filter.colmap.database import (
 )
 from xdg_filter.colmap.edit import EditResult, undo_log_path
 from xdg_filter.colmap.mapping import MappingResult, ModelSummary
+from xdg_filter.defaults import DEFAULT_MIN_INLIERS, DEFAULT_THRESHOLD
 from xdg_filter.errors import DatabaseError
 from xdg_filter.graph import connected_components, split_warnings
 from xdg_filter.html_report.sources import (
@@ -36,7 +37,6 @@ from xdg_filter.html_report.sources import (
     saved_geometries,
     stored_scores,
 )
-from xdg_filter.pipeline import DEFAULT_MIN_INLIERS, DEFAULT_THRESHOLD
 from xdg_filter.report import Report
 
 

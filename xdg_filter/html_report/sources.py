@@ -21,13 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from xdg_filter.colmap.database import (
-    MAX_IMAGE_ID,
-    Reader,
-    TwoViewGeometryRow,
-    blob_array,
-    open_read_only,
-)
+from xdg_filter.colmap.database import MAX_IMAGE_ID, TwoViewGeometryRow, blob_array
+from xdg_filter.colmap.sqlite_files import Reader, open_read_only
 
 BATCH = 500  # pair ids per IN (...) query: well under SQLite's 32766 host parameters
 

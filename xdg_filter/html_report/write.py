@@ -74,7 +74,7 @@ def report_dir_problem(
     image folder or a folder inside it (thumbnails would become images); an existing file; a
     non-empty folder that is not an earlier report. Call it before any work.
     """
-    from xdg_filter.colmap.database import side_files
+    from xdg_filter.colmap.sqlite_files import side_files
     from xdg_filter.outputs import default_score_store
 
     out = Path(out_dir).resolve()
