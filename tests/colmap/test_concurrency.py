@@ -144,3 +144,57 @@ def test_run_ids_are_never_reused(synthetic, scores_file):
         conn.commit()
         conn.close()
     assert ids == sorted(set(ids))
+
+
+CHILD = """
+import json, sys
+from xdg_filter.colmap.database import ColmapDatabase
+from xdg_filter.colmap.edit import apply_edit
+injected = {frozenset(p) for p in json.loads(sys.argv[2])}
+with ColmapDatabase.open(sys.argv[1], writable=True) as db:
+    removed = [c for c in db.list_pairs().candidates
+               if frozenset((c.name1, c.name2)) in injected]
+    apply_edit(db, removed, {p.pair_id: 0.1 for p in removed})
+"""
+
+
+def test_a_hundred_kills_at_random_moments_never_leave_a_half_edit_or_a_lost_record(
+    synthetic, tmp_path
+):
+    import random
+    import shutil
+
+    from xdg_filter.colmap.database import ColmapDatabase
+    from xdg_filter.colmap.edit import undo_latest
+
+    before = row_hashes(synthetic.database)
+    pairs = json.dumps([list(p) for p in synthetic.injected])
+    work = tmp_path / "work.db"
+
+    def child():
+        return subprocess.Popen([sys.executable, "-c", CHILD, str(work), pairs])
+
+    shutil.copy(synthetic.database, work)
+    clock = time.perf_counter()
+    assert child().wait() == 0
+    lifetime = time.perf_counter() - clock
+    after = row_hashes(work)
+    assert after != before
+    rng = random.Random(0)
+    outcomes = {"before": 0, "after": 0}
+    for _ in range(100):
+        for path in tmp_path.glob("work.db*"):
+            path.unlink()
+        shutil.copy(synthetic.database, work)
+        proc = child()
+        time.sleep(rng.uniform(0.3, 1.1) * lifetime)
+        proc.kill()
+        proc.wait()
+        state = row_hashes(work)
+        assert state in (before, after)  # all pairs or none
+        outcomes["before" if state == before else "after"] += 1
+        with ColmapDatabase.open(work, writable=True) as db:
+            if state == after:  # the edit committed: its record must be there to undo it
+                assert undo_latest(db).pairs == len(synthetic.injected)
+        assert row_hashes(work) == before
+    assert outcomes["before"] and outcomes["after"], outcomes  # both sides were hit
