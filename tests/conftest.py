@@ -59,3 +59,14 @@ def scene_copy(demo_scene, tmp_path):
     database = tmp_path / "database.db"
     copy_database(demo_scene.database_path, database)
     return database
+
+
+# Fixtures that cost tens of seconds on 2 cores: every test that needs one is slow, so the
+# quick loop (`pytest -m "not slow"`) stays quick without marking each test by hand.
+SLOW_FIXTURES = {"demo_scene", "demo_pairs"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
