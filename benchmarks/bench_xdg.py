@@ -1,24 +1,28 @@
-"""XDG pair inference: the reference-shaped naive path against the engine, on one pair graph.
+"""XDG pair inference: the naive path, the engine in fp32 and in bf16, against a measured roofline.
 
-    python benchmarks/bench_xdg.py                               # CPU defaults: a few minutes
+    python benchmarks/bench_xdg.py                                # CPU: base@280, base@560
     python benchmarks/bench_xdg.py --configs base@560 --images 11 --degree 10 --naive-pairs all
-    python benchmarks/bench_xdg.py --device cuda --images 64 --degree 10    # GPU
+    python benchmarks/bench_xdg.py --device cuda --configs base@560 --dtypes bf16   # a GPU
 
-The pair graph: ``--images`` images on a ring, each paired with its ``--degree`` nearest
-(every image has ``degree`` pairs), listed in a shuffled database order. Images are random
-640 x 480 JPEGs on disk; models are XDG with every weight random (LoRA adapters included, the
-head sharpened so that p(match) differs between pairs).
+First the roofline: a GEMM of each of the model's own linear shapes (qkv, proj, fc1, fc2 on
+the token count of one engine forward) is timed in fp32 and in bf16 (weights already bf16)
+on the same threads, and their FLOP-weighted rate is the measured roofline of that precision.
+Then, per config@resolution, on one pair graph:
 
 (a) naive, shaped like the reference: one pair at a time, both orders as full backbone passes
-    (``XDGClassifier.predict``), LoRA unmerged, both images decoded for every pair;
-(b) the engine (``xdg_filter.engine.PairEngine``): prefix cache, merged LoRA, batched both-order
-    passes, thread-pool decoding, its construction (copy + LoRA merge) included in its time.
+    (``XDGClassifier.predict``, fp32), LoRA unmerged, both images decoded for every pair;
+(b) the engine (``xdg_filter.engine.PairEngine``) in each ``--dtypes``: prefix cache, merged
+    LoRA, batched both-order passes, thread-pool decoding, its construction (copy, merge, cast)
+    included in its time; with ``--compile`` also through ``torch.compile``.
 
-The naive path has no state across pairs, so its ms/pair is measured on ``--naive-pairs``
-evenly spaced pairs of the graph (all with ``all``), and max |dp| is over those pairs. Peak
-memory is the process RSS (CPU) or the allocated CUDA memory while a path runs, weights included.
-TFLOP/s counts the FLOPs of the uncached model (4 view passes per pair), so the cache shows as
-extra speed; peak is the device's bf16 dense peak (``--peak-tflops`` to override).
+The pair graph: ``--images`` images on a ring, each paired with its ``--degree`` nearest, in a
+shuffled database order; images are random 640 x 480 JPEGs on disk; the model is XDG with every
+weight random, the head sharpened. The naive path has no state across pairs, so it is timed on
+``--naive-pairs`` evenly spaced pairs. TFLOP/s counts the FLOPs each path executes (matmuls
+and attention, FLOPs = 2 MACs): for the engine each image's prefix once, blocks alt_start+1 ..
+last-1 for 4 views per pair, the last block's keys/values only; "%roof" divides by the
+measured roofline of the path's precision, "%peak" (CUDA) by the device's bf16 dense peak.
+max|dp| is against the fp32 engine (the naive row: naive fp32 against engine fp32).
 """
 
 from __future__ import annotations
@@ -38,18 +42,19 @@ from PIL import Image
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from xdg_filter.engine import FolderImages, PairEngine  # noqa: E402
+from xdg_filter.engine.threads import set_compute_threads  # noqa: E402
 from xdg_filter.model.da3 import DA3_CONFIGS  # noqa: E402
 from xdg_filter.model.preprocess import load_image, to_tensor  # noqa: E402
 from xdg_filter.model.random_weights import randomise_  # noqa: E402
 from xdg_filter.model.xdg import XDGClassifier, XDGConfig  # noqa: E402
 
-# (config@resolution, images, degree, naive pairs): ~8 minutes in all on 2 shared cores, where
-# one naive DA3-Base pair at 560 takes about 2 minutes. The speedup barely depends on the
+# (config@resolution, images, degree, naive pairs): about 5 minutes in all on 2 shared cores,
+# where one naive DA3-Base pair at 560 takes about 40 s. The engine's gain barely depends on the
 # degree (the per-image prefix is 12/degree of a pair's ~26 view-blocks), so small graphs stand
 # in for large ones; --images/--degree/--naive-pairs scale up.
-CPU_DEFAULTS = [("small@224", 11, 10, 4), ("base@224", 6, 5, 2), ("small@560", 4, 3, 1)]
-CPU_DEFAULTS += [("base@560", 3, 2, 1)]
-CUDA_DEFAULTS = [(f"{c}@{r}", 64, 10, 32) for c in ("small", "base") for r in (224, 560)]
+CPU_DEFAULTS = [("base@280", 6, 4, 1), ("base@560", 4, 2, 1)]
+CUDA_DEFAULTS = [(f"{c}@{r}", 64, 10, 32) for c in ("small", "base") for r in (280, 560)]
+LINEARS = ("qkv", "proj", "fc1", "fc2")
 BF16_DENSE_PEAK_TFLOPS = {"H100": 989.0, "H200": 989.0, "A100": 312.0, "4090": 165.2}
 BF16_DENSE_PEAK_TFLOPS |= {"L40S": 362.0, "A10": 125.0, "L4": 121.0, "3090": 71.0}
 
@@ -120,17 +125,69 @@ def _rss() -> int:
         return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
+def block_flops(config, tokens: int, views: int, group: int) -> float:
+    """One block over ``views`` views of ``tokens`` tokens, attention over groups of ``group``
+    views: linears 24 D^2 per token, attention 4 (group n)^2 D per group."""
+    d = config.embed_dim
+    return 24 * d * d * tokens * views + 4 * (group * tokens) ** 2 * d * (views // group)
+
+
 def flops_per_pair(backbone: str, resolution: int) -> float:
     """Matmul + attention FLOPs of the uncached model for one pair in both orders (4 views)."""
     config = DA3_CONFIGS[backbone]
+    patches = (resolution // config.patch_size) ** 2
+    total = 4 * 2 * patches * 3 * config.patch_size**2 * config.embed_dim  # patch embedding
+    for i in range(config.depth):
+        glob = i >= config.alt_start and i % 2 == 1
+        total += block_flops(config, patches + 1, 4, 2 if glob else 1)
+    return float(total)
+
+
+def engine_flops(backbone: str, resolution: int, images: int, pairs: int) -> float:
+    """The FLOPs the engine executes for ``pairs`` pairs of ``images`` images (ample cache):
+    per image the patch embedding, blocks 0 .. alt_start-1 once and block alt_start for both
+    roles; per pair blocks alt_start+1 .. last-1 on 4 views, and of the last block the keys and
+    values of every token (its queries, attention and MLP for token 0 only are negligible)."""
+    config = DA3_CONFIGS[backbone]
     d, patches = config.embed_dim, (resolution // config.patch_size) ** 2
     n = patches + 1
-    total = 4 * 2 * patches * 3 * config.patch_size**2 * d  # patch embedding
-    for i in range(config.depth):
-        total += 4 * 24 * d * d * n  # qkv, proj, fc1, fc2 for 4 views
-        glob = i >= config.alt_start and i % 2 == 1
-        total += 2 * 4 * (2 * n) ** 2 * d if glob else 4 * 4 * n * n * d
-    return float(total)
+    per_image = 2 * patches * 3 * config.patch_size**2 * d
+    per_image += sum(block_flops(config, n, 1, 1) for _ in range(config.alt_start))
+    per_image += block_flops(config, n, 2, 1)
+    last = max(config.out_layers)
+    per_pair = 4 * 4 * d * d * n  # the last block's k and v for 4 views
+    for i in range(config.alt_start + 1, last):
+        per_pair += block_flops(config, n, 4, 2 if i % 2 == 1 else 1)
+    return float(images * per_image + pairs * per_pair)
+
+
+def gemm_roofline(backbone: str, tokens: int, dtype: torch.dtype, device, reps: int = 5):
+    """TFLOP/s of the model's linear shapes on ``tokens`` rows in ``dtype`` (weights already
+    in it): total FLOPs over the sum of each shape's best time of ``reps``."""
+    config = DA3_CONFIGS[backbone]
+    d = config.embed_dim
+    shapes = {"qkv": (d, 3 * d), "proj": (d, d), "fc1": (d, 4 * d), "fc2": (4 * d, d)}
+    flops = seconds = 0.0
+    with torch.inference_mode():
+        for fan_in, fan_out in (shapes[name] for name in LINEARS):
+            x = torch.randn(tokens, fan_in, device=device).to(dtype)
+            weight = (0.02 * torch.randn(fan_out, fan_in, device=device)).to(dtype)
+            bias = torch.zeros(fan_out, device=device, dtype=dtype)
+            best = float("inf")
+            for _ in range(reps + 1):  # the first is a warm-up
+                _sync(device)
+                start = time.perf_counter()
+                torch.nn.functional.linear(x, weight, bias)
+                _sync(device)
+                best = min(best, time.perf_counter() - start)
+            flops += 2 * tokens * fan_in * fan_out
+            seconds += best
+    return flops / seconds / 1e12
+
+
+def _sync(device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 
 
 def naive(model, folder: Path, pairs, resolution: int) -> dict:
@@ -141,8 +198,10 @@ def naive(model, folder: Path, pairs, resolution: int) -> dict:
     return p
 
 
-def engine(model, folder: Path, pairs, resolution: int, args) -> tuple[dict, PairEngine]:
-    run = PairEngine(model, batch_size=args.batch_size, cache_mem=args.cache_mem)
+def engine(model, folder: Path, pairs, resolution: int, args, dtype, compile=False):
+    run = PairEngine(
+        model, batch_size=args.batch_size, cache_mem=args.cache_mem, dtype=dtype, compile=compile
+    )
     with FolderImages(folder, resolution, workers=args.workers) as images:
         outcomes = [o for batch in run.score(pairs, images) for o in batch]
     return {o.key: o.p_match for o in outcomes}, run
@@ -168,25 +227,30 @@ def peak_tflops(device: torch.device, override: float | None) -> float | None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--configs", nargs="*", help="e.g. base@560 (default: all four)")
+    parser.add_argument("--configs", nargs="*", help="e.g. base@560 (default: per device)")
     parser.add_argument("--images", type=int, help="images in the graph (default per config)")
     parser.add_argument("--degree", type=int, help="pairs per image (default per config)")
-    parser.add_argument("--naive-pairs", help="pairs timed on the naive path, or 'all'")
+    parser.add_argument("--naive-pairs", help="pairs timed on the naive path, 0, or 'all'")
     parser.add_argument("--batch-size", type=int, help="engine pairs per forward (default auto)")
     parser.add_argument("--cache-mem", type=int, help="engine prefix-cache bytes (default auto)")
     parser.add_argument("--workers", type=int, default=4, help="engine decode threads")
-    parser.add_argument("--dtype", default="auto", help="autocast: auto (bf16 on CUDA), fp32")
+    parser.add_argument("--dtypes", nargs="*", default=["fp32", "bf16"], help="engine dtypes")
+    parser.add_argument("--compile", action="store_true", help="also the engine compiled")
     parser.add_argument("--peak-tflops", type=float, help="device bf16 dense peak")
+    parser.add_argument("--target-ms", type=float, help="print ms/pair against this target")
     args = parser.parse_args()
     device = torch.device(args.device)
+    if device.type == "cpu":
+        set_compute_threads()
     defaults = CUDA_DEFAULTS if device.type == "cuda" else CPU_DEFAULTS
     wanted = args.configs or [c for c, *_ in defaults]
     sizes = {c: rest for c, *rest in defaults}
     peak = peak_tflops(device, args.peak_tflops)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
     print(f"device: {name}, torch {torch.__version__}, {torch.get_num_threads()} threads")
-    columns = "config graph path ms/pair pairs/s peak-MiB max|dp| speedup"
-    header = columns.split() + (["TFLOP/s", "%peak"] if device.type == "cuda" else [])
+    header = ["config", "graph", "path", "ms/pair", "pairs/s", "peak-MiB", "TFLOP/s", "%roof"]
+    header += ["max|dp|", "speedup"]
+    header += ["%peak"] if device.type == "cuda" else []
     rows = []
     for spec in wanted:
         backbone, resolution = spec.split("@")[0], int(spec.split("@")[1])
@@ -197,35 +261,70 @@ def main() -> None:
             naive_count = len(pairs) if args.naive_pairs == "all" else int(args.naive_pairs)
         sample = pairs[:: max(1, len(pairs) // max(1, naive_count))][:naive_count]
         model = random_xdg(backbone).to(device)
-        model.inference_dtype = args.dtype
+        model.inference_dtype = "fp32"
+        batch = PairEngine(model, batch_size=args.batch_size).batch_size_for(resolution)
+        tokens = batch * 4 * ((resolution // DA3_CONFIGS[backbone].patch_size) ** 2 + 1)
+        roof = {d: gemm_roofline(backbone, tokens, _DTYPE[d], device) for d in args.dtypes}
+        print(f"{spec}: measured GEMM roofline at {tokens} tokens: "
+              + ", ".join(f"{d} {r:.2f} TFLOP/s" for d, r in roof.items()), flush=True)  # fmt: skip
+        graph = f"{images}img x{min(degree, images - 1)} ={len(pairs)}p"
+        runs = [(d, False) for d in args.dtypes]
+        runs += [(d, True) for d in args.dtypes if args.compile]
         with tempfile.TemporaryDirectory() as tmp:
             folder = Path(tmp)
             write_images(folder, images)
             warm = ring_graph(3, 2)[:1]  # first-call overheads (allocator, kernels) off the clock
-            naive(model, folder, warm, resolution)
-            engine(model, folder, warm, resolution, args)
-            p_naive, t_naive, m_naive = timed(device, naive, model, folder, sample, resolution)
-            (p_engine, run), t_engine, m_engine = timed(
-                device, engine, model, folder, pairs, resolution, args
-            )
-        dp = max(abs(p_naive[k] - p_engine[k]) for k in p_naive)
-        graph = f"{images}img x{min(degree, images - 1)} ={len(pairs)}p"
-        per_naive, per_engine = t_naive / len(sample), t_engine / len(pairs)
-        for path, per, mem in (
-            (f"naive({len(sample)}p)", per_naive, m_naive),
-            (f"engine(b{run.batch_size_for(resolution)})", per_engine, m_engine),
-        ):
-            row = [spec, graph, path, f"{1000 * per:.1f}", f"{1 / per:.2f}", f"{mem / 2**20:.0f}"]
-            row += [f"{dp:.1e}", f"{per_naive / per:.2f}x"]
+            results = {}
+            if sample:
+                naive(model, folder, warm, resolution)
+                p, seconds, mem = timed(device, naive, model, folder, sample, resolution)
+                results["naive fp32"] = (p, seconds / len(sample), mem, "fp32", len(sample))
+            for dtype, compiled in runs:
+                label = f"engine {dtype}" + (" compiled" if compiled else "")
+                start = time.perf_counter()
+                engine(model, folder, warm, resolution, args, dtype, compiled)
+                if compiled:
+                    print(f"{spec}: {label} warm-up {time.perf_counter() - start:.0f} s")
+                (p, run), seconds, mem = timed(
+                    device, engine, model, folder, pairs, resolution, args, dtype, compiled
+                )
+                results[label] = (p, seconds / len(pairs), mem, dtype, len(pairs))
+        reference = results.get("engine fp32", results.get("naive fp32"))[0]
+        naive_per = results["naive fp32"][1] if "naive fp32" in results else None
+        for label, (p, per, mem, dtype, count) in results.items():
+            if label.startswith("naive"):
+                flops = flops_per_pair(backbone, resolution)
+            else:
+                flops = engine_flops(backbone, resolution, images, len(pairs)) / len(pairs)
+            tflops = flops / per / 1e12
+            dp = max(abs(p[k] - reference[k]) for k in p)
+            row = [spec, graph, f"{label} ({count}p)", f"{1000 * per:.0f}", f"{1 / per:.2f}"]
+            row += [f"{mem / 2**20:.0f}", f"{tflops:.3f}"]
+            row += [f"{100 * tflops / roof[dtype]:.0f}%" if dtype in roof else "?"]
+            row += [f"{dp:.1e}", f"{naive_per / per:.2f}x" if naive_per else "-"]
             if device.type == "cuda":
-                tflops = flops_per_pair(backbone, resolution) / per / 1e12
-                row += [f"{tflops:.1f}", f"{100 * tflops / peak:.0f}%" if peak else "?"]
+                row += [f"{100 * tflops / peak:.1f}%" if peak else "?"]
             rows.append(row)
             print("  ".join(row), flush=True)
+            if args.target_ms and not label.startswith("naive"):
+                verdict = "meets" if 1000 * per <= args.target_ms else "misses"
+                print(f"{spec} {label}: {1000 * per:.2f} ms/pair {verdict} {args.target_ms} ms")
+        ratio = _ratio(results, "engine bf16", "engine fp32")
+        if ratio:
+            print(f"{spec}: engine bf16 is {ratio:.2f}x engine fp32")
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
     print()
     for row in [header, *rows]:
         print("| " + " | ".join(v.ljust(w) for v, w in zip(row, widths, strict=True)) + " |")
+
+
+_DTYPE = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def _ratio(results, faster: str, slower: str) -> float | None:
+    if faster in results and slower in results:
+        return results[slower][1] / results[faster][1]
+    return None
 
 
 if __name__ == "__main__":

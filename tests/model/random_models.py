@@ -13,5 +13,9 @@ RESOLUTION = 112  # 8 x 8 patches: fast on CPU, still exercises pos-embed interp
 
 
 def random_xdg(seed: int = 0) -> XDGClassifier:
+    """Small XDG, every weight random; ``predict`` in fp32, the numerical reference (``auto``
+    would be bf16 on a CPU with AMX or AVX512-BF16)."""
     torch.manual_seed(seed)
-    return randomise_(XDGClassifier(XDGConfig(backbone="small")), seed).eval()
+    model = randomise_(XDGClassifier(XDGConfig(backbone="small")), seed).eval()
+    model.inference_dtype = "fp32"
+    return model

@@ -10,12 +10,12 @@ import torch
 import torch.nn.functional as F
 from random_models import RESOLUTION
 
+from xdg_filter.model.precision import autocast_dtype, cpu_flags, cpu_has_native_bf16
 from xdg_filter.model.xdg import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     MATCH_CLASS,
     XDGClassifier,
-    autocast_dtype,
     resolve_device,
 )
 
@@ -157,9 +157,9 @@ def test_p_is_not_exactly_symmetric_in_the_two_images(small_xdg, one_pass):
     assert not torch.equal(logits[:1].softmax(-1)[:, 1], swapped)
 
 
-def test_autocast_is_fp32_on_cpu_and_bf16_or_fp16_on_cuda():
+def test_auto_is_bf16_on_a_cpu_with_native_bf16_and_on_cuda_from_ampere():
     cpu = torch.device("cpu")
-    assert autocast_dtype(cpu, "auto") is None
+    assert autocast_dtype(cpu, "auto") is (torch.bfloat16 if cpu_has_native_bf16() else None)
     assert autocast_dtype(cpu, "fp32") is None
     assert autocast_dtype(cpu, "bf16") is torch.bfloat16
     assert autocast_dtype(cpu, torch.float16) is torch.float16
@@ -170,6 +170,14 @@ def test_autocast_is_fp32_on_cpu_and_bf16_or_fp16_on_cuda():
         major, _ = torch.cuda.get_device_capability(cuda)
         expected = torch.bfloat16 if major >= 8 else torch.float16
         assert autocast_dtype(cuda, "auto") is expected
+
+
+def test_native_bf16_is_read_off_the_amx_or_avx512_bf16_cpu_flags(tmp_path):
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nflags\t\t: fpu avx512f amx_bf16 amx_tile\n")
+    assert {"amx_bf16", "avx512f"} <= cpu_flags(cpuinfo)
+    assert cpu_flags(tmp_path / "absent") == set()
+    assert cpu_has_native_bf16() == bool(cpu_flags() & {"amx_bf16", "avx512_bf16"})
 
 
 def test_devices_are_checked():

@@ -25,6 +25,7 @@ def model() -> XDGClassifier:
     """A Small XDG model whose head is sharpened, so every pair gets a clearly different p."""
     torch.manual_seed(0)
     model = XDGClassifier(XDGConfig(backbone="small")).eval()
+    model.inference_dtype = "fp32"  # expected_p's precision
     with torch.no_grad():
         model.classifier.proj[4].weight.mul_(50)
     return model
@@ -68,7 +69,7 @@ def test_it_is_a_scorer_named_xdg(model):
 
 
 def test_every_candidate_gets_its_own_p_match_keyed_by_pair_id(model, images):
-    scores = XDGScorer(model=model, resolution=R, batch_size=2).score(inputs(images))
+    scores = XDGScorer(model=model, resolution=R, batch_size=2, dtype="fp32").score(inputs(images))
     assert scores.unscored == {}
     expected = expected_p(model, images, CANDIDATES)
     assert scores.p_match.keys() == expected.keys()
@@ -77,8 +78,9 @@ def test_every_candidate_gets_its_own_p_match_keyed_by_pair_id(model, images):
 
 
 def test_scores_do_not_depend_on_the_batch_size(model, images):
-    one = XDGScorer(model=model, resolution=R, batch_size=1).score(inputs(images)).p_match
-    three = XDGScorer(model=model, resolution=R, batch_size=3).score(inputs(images)).p_match
+    one = XDGScorer(model=model, resolution=R, batch_size=1, dtype="fp32")
+    three = XDGScorer(model=model, resolution=R, batch_size=3, dtype="fp32")
+    one, three = one.score(inputs(images)).p_match, three.score(inputs(images)).p_match
     assert one.keys() == three.keys()
     assert all(one[k] == pytest.approx(three[k], abs=1e-5) for k in one)
 

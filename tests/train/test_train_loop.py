@@ -84,7 +84,8 @@ def test_a_new_run_refuses_to_overwrite_a_training_run(labelled, straight_run):
 def test_every_epoch_checkpoint_loads_strictly_in_the_scorer(labelled, straight_run):
     model, _, out, result = straight_run
     assert [e.checkpoint.name for e in result.epochs] == ["epoch_00.pth", "epoch_01.pth"]
-    scorer = XDGClassifier.from_checkpoint(result.epochs[-1].checkpoint, device="cpu")
+    checkpoint = result.epochs[-1].checkpoint
+    scorer = XDGClassifier.from_checkpoint(checkpoint, device="cpu", dtype="fp32")
     images = torch.rand(2, 2, 3, 28, 42)
     model.eval()
     with torch.no_grad():

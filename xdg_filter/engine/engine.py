@@ -14,9 +14,15 @@ What the plain ``XDGClassifier.predict`` path computes per pair, and what the en
   pairs while cached.
 
 In fp32 the probabilities equal ``predict``'s to within 1e-5 (GEMM batch-shape round-off only;
-the benchmark measured max |dp| <= 2e-7 on random weights). Under bf16 autocast the two paths
-round differently (different GEMM shapes, the cache kept in fp32), so agreement is at bf16
-level, not bit-exact; that tolerance has not been measured yet (no GPU here).
+the benchmark measured max |dp| <= 2e-7 on random weights).
+
+bf16, on the CPU and on CUDA alike: the backbone's weights are cast to bf16 once, here, and it
+runs in bf16 end to end -- GEMMs, SDPA, norms, the residual stream and the prefix cache -- with
+no autocast re-casting weights on every call (autocast caches no casts under inference_mode).
+The fusion MLP and head (under 1 % of the FLOPs) stay fp32 on fp32 camera tokens, so the
+logits are not rounded to bf16. The accuracy this costs is measured in the README ("bf16 on
+the CPU"). fp16 (CUDA before Ampere) keeps fp32 weights under autocast instead: fp16 cannot
+hold the residual stream's range.
 """
 
 from __future__ import annotations
@@ -36,7 +42,8 @@ from xdg_filter.engine.schedule import Schedule
 from xdg_filter.errors import ImageError
 from xdg_filter.model.da3 import BlockState
 from xdg_filter.model.lora import merge_lora
-from xdg_filter.model.xdg import MATCH_CLASS, XDGClassifier, autocast_dtype
+from xdg_filter.model.precision import resolve_dtype
+from xdg_filter.model.xdg import MATCH_CLASS, XDGClassifier
 
 
 class PairOutcome(NamedTuple):
@@ -61,23 +68,28 @@ class PairEngine:
 
         ``batch_size``: pairs per forward (both orders run together), by default from free
         memory; ``cache_mem``: prefix-cache budget in bytes, by default ``default_cache_mem``;
-        ``dtype``: autocast dtype as for ``predict`` (default: the model's); ``compile``: run
-        the per-pair blocks through ``torch.compile``.
+        ``dtype``: 'auto', 'fp32', 'bf16', 'fp16' or a torch dtype (``resolve_dtype``; default:
+        the model's ``inference_dtype``); ``compile``: run the per-pair blocks through
+        ``torch.compile``.
         """
         if batch_size is not None and batch_size < 1:
             raise ValueError(f"batch size must be at least 1, not {batch_size}")
         self.device = model.mean.device
-        self.amp = autocast_dtype(self.device, model.inference_dtype if dtype is None else dtype)
+        self.dtype = resolve_dtype(self.device, model.inference_dtype if dtype is None else dtype)
         self.model = copy.deepcopy(model) if copy_model else model
-        merge_lora(self.model)
+        merge_lora(self.model)  # in fp32, before any cast
         self.model.eval().requires_grad_(False)
         self.da3 = self.model.da3
+        # The backbone's tokens (and cache entries) are in token_dtype; fp16 runs under autocast.
+        self.amp = torch.float16 if self.dtype == torch.float16 else None
+        self.token_dtype = torch.bfloat16 if self.dtype == torch.bfloat16 else torch.float32
+        self.da3.to(self.token_dtype)
         config = self.da3.config
         self.first_pair_block = config.alt_start + 1
         self.last_block = max(config.out_layers)
         if not all(self.da3.is_global(i) for i in config.out_layers):
             raise ValueError("the engine reads camera tokens at global blocks only")
-        if self.device.type == "cuda" and self.amp is not None:
+        if self.device.type == "cuda" and self.dtype != torch.float32:
             # TF32 for what autocast leaves in fp32, as the reference runs; an explicit fp32
             # request keeps full fp32 matmuls.
             torch.set_float32_matmul_precision("high")
@@ -92,7 +104,8 @@ class PairEngine:
         patches = (resolution // self.da3.config.patch_size) ** 2
         if self.batch_size is not None:
             return self.batch_size
-        return auto_batch_size(self.device, 1 + patches, self.da3.config.embed_dim, self.cache_mem)
+        tokens, dim, size = 1 + patches, self.da3.config.embed_dim, self.token_dtype.itemsize
+        return auto_batch_size(self.device, tokens, dim, self.cache_mem, size)
 
     def score(
         self,
@@ -158,16 +171,16 @@ class PairEngine:
         return host.to(self.device, non_blocking=True).permute(0, 3, 1, 2)
 
     def role_tokens(self, images: Tensor) -> Tensor:
-        """images (M, 3, R, R) uint8 or [0, 1] -> (M, 2, N, C) fp32 tokens after block
-        alt_start, with view role 0 (reference camera token) and 1 (other view)."""
+        """images (M, 3, R, R) uint8 or [0, 1] -> (M, 2, N, C) tokens (``token_dtype``) after
+        block alt_start, with view role 0 (reference camera token) and 1 (other view)."""
         images = images.float() / 255 if images.dtype == torch.uint8 else images.float()
-        images = (images - self.model.mean) / self.model.std
+        images = ((images - self.model.mean) / self.model.std).to(self.token_dtype)
         alt_start = self.da3.config.alt_start
         state = self.da3.run_blocks(self.da3.embed(images[:, None]), alt_start)
         # As a two-view group, view 0 gets the reference token and view 1 the other one; the
         # block is local, so the two copies never see each other.
         both_roles = BlockState(state.tokens.expand(-1, 2, -1, -1), state.grid, alt_start)
-        return self.da3.run_blocks(both_roles, alt_start + 1).tokens.float()
+        return self.da3.run_blocks(both_roles, alt_start + 1).tokens
 
     def camera_tokens(self, tokens: Tensor, index_a: Tensor, index_b: Tensor) -> list[Tensor]:
         """tokens (U, 2, N, C) from ``role_tokens``; pairs (index_a[i], index_b[i]) -> per stage
@@ -183,7 +196,7 @@ class PairEngine:
 
     def _uncompiled_pair_probabilities(self, tokens: Tensor, index_a, index_b) -> Tensor:
         """(P,) p(match) of the pairs (index_a[i], index_b[i]) of ``tokens``."""
-        stages = self.camera_tokens(tokens, index_a, index_b)
+        stages = [stage.float() for stage in self.camera_tokens(tokens, index_a, index_b)]
         logits = self.model.classifier(self.model.fuse(stages))
         return logits.float().softmax(dim=-1)[:, MATCH_CLASS]
 

@@ -5,6 +5,8 @@ decodes and resamples), in the order the schedule first needs the images, holdin
 ``lookahead`` decoded images that the engine has not yet taken. The engine asks for an image
 only when its prefix is not cached, so an image is decoded once per run unless the prefix cache
 is too small to keep it until its last pair (then it is decoded again, never substituted).
+The decoding threads run at a lower priority than the compute threads
+(``threads.lower_thread_priority``).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
+from xdg_filter.engine.threads import lower_thread_priority
 from xdg_filter.model.preprocess import load_image
 
 
@@ -64,7 +67,9 @@ class FolderImages:
         self.resolution = resolution
         self.decode = decode
         self.lookahead = max(1, lookahead)
-        self._pool = ThreadPoolExecutor(max(1, workers), thread_name_prefix="xdg-decode")
+        self._pool = ThreadPoolExecutor(
+            max(1, workers), thread_name_prefix="xdg-decode", initializer=lower_thread_priority
+        )
         self._queue: deque[str] = deque()
         self._pending: dict[str, Future] = {}
 

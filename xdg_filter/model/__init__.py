@@ -5,6 +5,7 @@ Knows nothing of COLMAP: images in, p(match) out.
 
 from xdg_filter.model.da3 import DA3_CONFIGS, DA3Backbone, DA3Config
 from xdg_filter.model.lora import LoRALinear, inject_lora, merge_lora
+from xdg_filter.model.precision import autocast_dtype, resolve_dtype
 from xdg_filter.model.preprocess import DEFAULT_RESOLUTION, check_resolution, load_image
 from xdg_filter.model.weights import (
     describe_weights,
@@ -13,7 +14,7 @@ from xdg_filter.model.weights import (
     read_checkpoint,
     resolve_weights,
 )
-from xdg_filter.model.xdg import XDGClassifier, XDGConfig, autocast_dtype, resolve_device
+from xdg_filter.model.xdg import XDGClassifier, XDGConfig, resolve_device
 
 __all__ = [
     "DA3_CONFIGS",
@@ -33,5 +34,6 @@ __all__ = [
     "merge_lora",
     "read_checkpoint",
     "resolve_device",
+    "resolve_dtype",
     "resolve_weights",
 ]

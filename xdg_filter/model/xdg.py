@@ -30,6 +30,7 @@ from torch import Tensor, nn
 
 from xdg_filter.model.da3 import DA3_CONFIGS, DA3Backbone
 from xdg_filter.model.lora import DEFAULT_TARGETS, inject_lora
+from xdg_filter.model.precision import autocast_dtype
 from xdg_filter.model.weights import infer_backbone, load_da3_backbone, load_strict, read_checkpoint
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -213,31 +214,3 @@ def resolve_device(spec: str | torch.device = "auto") -> torch.device:
         if device.index is not None and device.index >= torch.cuda.device_count():
             raise ValueError(f"device {spec!r}: only {torch.cuda.device_count()} CUDA device(s)")
     return device
-
-
-_DTYPES = {
-    "fp32": torch.float32,
-    "float32": torch.float32,
-    "bf16": torch.bfloat16,
-    "bfloat16": torch.bfloat16,
-    "fp16": torch.float16,
-    "float16": torch.float16,
-}
-
-
-def autocast_dtype(device: torch.device, dtype: str | torch.dtype = "auto") -> torch.dtype | None:
-    """The autocast dtype to run under, or None for plain fp32.
-
-    'auto': bf16 on CUDA from Ampere (compute capability 8) on, fp16 before, fp32 on the CPU --
-    the reference's ``resolve_autocast_dtype``. An explicit dtype is honoured as given.
-    """
-    if isinstance(dtype, str):
-        if dtype == "auto":
-            if device.type != "cuda":
-                return None
-            major, _ = torch.cuda.get_device_capability(device)
-            return torch.bfloat16 if major >= 8 else torch.float16
-        if dtype not in _DTYPES:
-            raise ValueError(f"unknown dtype {dtype!r}: use auto, fp32, bf16 or fp16")
-        dtype = _DTYPES[dtype]
-    return None if dtype == torch.float32 else dtype

@@ -12,6 +12,8 @@ pairs unscored with the reason -- never a substitute image or a shifted score.
 from __future__ import annotations
 
 import sqlite3
+import sys
+import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -27,10 +29,12 @@ from xdg_filter.engine.score_store import (
     model_fingerprint,
     store_path_for,
 )
+from xdg_filter.engine.threads import set_compute_threads
 from xdg_filter.errors import ExitCode, ImageError, WeightsError, XdgFilterError
+from xdg_filter.model.precision import precision_name, resolve_dtype
 from xdg_filter.model.preprocess import DEFAULT_RESOLUTION, check_resolution, load_image
 from xdg_filter.model.weights import find_weights, how_to_get_weights, resolve_weights
-from xdg_filter.model.xdg import XDGClassifier, autocast_dtype, resolve_device
+from xdg_filter.model.xdg import XDGClassifier, resolve_device
 from xdg_filter.scorers.base import PairScores, ScoringInputs
 
 
@@ -61,7 +65,7 @@ class XDGScorer:
             self.resolution = check_resolution(resolution)
             self.device = resolve_device(device) if model is None else model.mean.device
             self.dtype = dtype
-            self.amp = autocast_dtype(self.device, dtype)
+            self.precision = precision_name(resolve_dtype(self.device, dtype))
         except ValueError as err:
             raise XdgFilterError(str(err), ExitCode.USAGE) from None
         if batch_size is not None and batch_size < 1:
@@ -81,7 +85,14 @@ class XDGScorer:
         self._engine: PairEngine | None = None
         self._model_fingerprint: str | None = None
         where = f"{self.location.path} from {self.location.source}" if self.location else "model"
-        self.note = f"{where}, {self.device}, {self.resolution}px"
+        self.note = f"{where}, {self.device}, {self.resolution}px, {self.precision}"
+        # What ran, for the report's JSON (``scorer_details``).
+        self.details: dict[str, object] = {
+            "device": str(self.device),
+            "dtype_requested": dtype,
+            "precision": self.precision,
+            "resolution": self.resolution,
+        }
 
     @classmethod
     def from_options(cls, options, required: bool = True) -> XDGScorer:
@@ -116,7 +127,11 @@ class XDGScorer:
     def engine(self) -> PairEngine:
         if self._engine is None:
             model = self.model
-            self._model_fingerprint = model_fingerprint(model, f"{self.device.type}:{self.amp}")
+            # A score depends on the precision it was computed in: part of the store's key.
+            precision = f"{self.device.type}:{self.precision}"
+            self._model_fingerprint = model_fingerprint(model, precision)
+            if self.device.type == "cpu":
+                self.details["threads"] = set_compute_threads()
             self._engine = PairEngine(
                 model,
                 batch_size=self.batch_size,
@@ -147,7 +162,7 @@ class XDGScorer:
         by_id = {c.pair_id: c for c in todo}
         pairs = [(c.pair_id, c.name1, c.name2) for c in todo]
         images = FolderImages(inputs.images, self.resolution, self.workers, decode=load_image)
-        progress = tqdm(total=len(pairs), desc="xdg", unit="pair", disable=None)
+        progress = PairProgress(len(pairs))
         try:
             for outcomes in engine.score(pairs, images, self.skip_unreadable):
                 produced = []
@@ -163,6 +178,7 @@ class XDGScorer:
                 progress.update(len(outcomes))
         finally:
             progress.close()
+            self.details["pairs_per_second"] = progress.rate()
             images.close()
             if store is not None:
                 store.close()
@@ -199,3 +215,51 @@ class XDGScorer:
         except (sqlite3.Error, OSError) as err:  # a read-only folder: score without resuming
             self.note += f"; score store {path} unusable ({err}), scores not kept"
             return None
+
+
+class PairProgress:
+    """Pairs scored, pairs/s and the ETA: a tqdm bar on a terminal; elsewhere (a log file of
+    an overnight run) one line on stderr every ``every`` seconds."""
+
+    def __init__(self, total: int, every: float = 60.0):
+        self.total, self.done, self.every = total, 0, every
+        self.start = self._last_line = time.perf_counter()
+        self.bar = None
+        if sys.stderr.isatty() and total:
+            # smoothing 0.05: the ETA follows a long window (a batch that computes new image
+            # prefixes takes longer than one that reuses them).
+            self.bar = tqdm(
+                total=total, desc="xdg", unit="pair", smoothing=0.05, dynamic_ncols=True,
+                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} pairs "
+                "[{elapsed}<{remaining} ETA, {rate_fmt}]",
+            )  # fmt: skip
+
+    def update(self, pairs: int) -> None:
+        self.done += pairs
+        if self.bar is not None:
+            self.bar.update(pairs)
+        elif time.perf_counter() - self._last_line >= self.every and self.done < self.total:
+            self._last_line = time.perf_counter()
+            rate = self.rate()
+            eta = (self.total - self.done) / rate if rate else float("inf")
+            print(
+                f"xdg: {self.done}/{self.total} pairs, {rate:.2f} pairs/s, ETA {_hms(eta)}",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    def rate(self) -> float:
+        """Pairs per second so far."""
+        elapsed = time.perf_counter() - self.start
+        return round(self.done / elapsed, 3) if elapsed > 0 else 0.0
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _hms(seconds: float) -> str:
+    if seconds == float("inf"):
+        return "?"
+    minutes, secs = divmod(int(seconds), 60)
+    return f"{minutes // 60}:{minutes % 60:02d}:{secs:02d}"
