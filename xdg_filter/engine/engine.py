@@ -163,12 +163,14 @@ class PairEngine:
         return torch.autocast(self.device.type, dtype=self.amp, enabled=self.amp is not None)
 
     def _upload(self, pixels: list[np.ndarray]) -> Tensor:
-        """(R, R, 3) uint8 images -> (M, 3, R, R) uint8 on the device; pinned host memory makes
-        the copy asynchronous on CUDA."""
+        """(R, R, 3) uint8 images -> (M, 3, R, R) uint8 on the device."""
+        return self._host_batch(pixels).to(self.device, non_blocking=True).permute(0, 3, 1, 2)
+
+    def _host_batch(self, pixels: list[np.ndarray]) -> Tensor:
+        """The images stacked on the host, in pinned memory for a CUDA device (which makes the
+        copy asynchronous)."""
         host = torch.from_numpy(np.stack(pixels))
-        if self.device.type == "cuda":
-            host = host.pin_memory()
-        return host.to(self.device, non_blocking=True).permute(0, 3, 1, 2)
+        return host.pin_memory() if self.device.type == "cuda" else host
 
     def role_tokens(self, images: Tensor) -> Tensor:
         """images (M, 3, R, R) uint8 or [0, 1] -> (M, 2, N, C) tokens (``token_dtype``) after

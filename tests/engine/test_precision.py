@@ -1,0 +1,106 @@
+"""The engine's bf16 path (one code path for the CPU and CUDA): weights cast once, bf16 end to
+end, head in fp32; and the CPU thread and progress settings around it."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+from conftest import random_pixels
+
+from xdg_filter.engine import MemoryImages, PairEngine
+from xdg_filter.engine.threads import available_cores, lower_thread_priority, set_compute_threads
+from xdg_filter.model.precision import cpu_has_native_bf16, precision_name, resolve_dtype
+from xdg_filter.scorers.xdg import PairProgress
+
+PAIRS = [(0, 1), (0, 2), (1, 2), (3, 4), (2, 5), (0, 5), (4, 5), (1, 3)]
+
+
+def keyed_pairs():
+    return [(100 + k, f"{a:02d}.png", f"{b:02d}.png") for k, (a, b) in enumerate(PAIRS)]
+
+
+def run(engine: PairEngine, pixels) -> dict:
+    return {o.key: o.p_match for b in engine.score(keyed_pairs(), MemoryImages(pixels)) for o in b}
+
+
+@pytest.fixture(scope="module")
+def pixels():
+    return random_pixels(6)
+
+
+def test_bf16_casts_the_backbone_once_and_keeps_the_head_in_fp32(sharp_xdg):
+    engine = PairEngine(sharp_xdg, dtype="bf16")
+    assert {p.dtype for p in engine.da3.parameters()} == {torch.bfloat16}
+    head = [*engine.model.raw_agg_mlp.parameters(), *engine.model.classifier.parameters()]
+    assert {p.dtype for p in head} == {torch.float32}
+    assert engine.amp is None  # no autocast: nothing is re-cast per call
+    assert {p.dtype for p in sharp_xdg.parameters()} == {torch.float32}  # the caller's model
+
+
+def test_bf16_cache_entries_are_bf16_and_half_the_fp32_bytes(sharp_xdg, pixels):
+    sizes = {}
+    for dtype in ("fp32", "bf16"):
+        engine = PairEngine(sharp_xdg, dtype=dtype, batch_size=8)
+        image = torch.from_numpy(pixels["00.png"]).permute(2, 0, 1)[None]
+        with torch.inference_mode():
+            tokens = engine.role_tokens(image)
+        assert tokens.dtype == engine.token_dtype
+        sizes[dtype] = tokens.element_size()
+    assert sizes == {"fp32": 4, "bf16": 2}
+
+
+def test_bf16_p_match_is_close_to_fp32(sharp_xdg, pixels):
+    fp32 = run(PairEngine(sharp_xdg, dtype="fp32", batch_size=3), pixels)
+    bf16 = run(PairEngine(sharp_xdg, dtype="bf16", batch_size=3), pixels)
+    assert bf16.keys() == fp32.keys()
+    assert max(abs(bf16[k] - fp32[k]) for k in fp32) <= 5e-3  # 7e-4 measured
+    assert len({round(p, 3) for p in bf16.values()}) > 4  # still tells the pairs apart
+
+
+def test_auto_runs_bf16_exactly_where_the_cpu_has_native_bf16(sharp_xdg):
+    engine = PairEngine(sharp_xdg, dtype="auto")
+    expected = torch.bfloat16 if cpu_has_native_bf16() else torch.float32
+    assert engine.dtype == expected == resolve_dtype(torch.device("cpu"), "auto")
+    assert precision_name(None) == "fp32" and precision_name(torch.bfloat16) == "bf16"
+
+
+def test_compute_threads_never_exceed_the_cores_this_process_may_use():
+    assert 1 <= available_cores() <= len(os.sched_getaffinity(0))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(available_cores() + 3)
+        assert set_compute_threads() == (
+            available_cores() + 3 if "OMP_NUM_THREADS" in os.environ else available_cores()
+        )
+        torch.set_num_threads(1)
+        assert set_compute_threads() == 1  # a lower choice is kept
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_a_decode_thread_lowers_only_its_own_priority():
+    import threading
+
+    seen = {}
+    main_before = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    def worker():
+        lower_thread_priority(10)
+        seen["thread"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    thread = threading.Thread(target=worker)
+    thread.start()
+    thread.join()
+    assert seen["thread"] >= max(10, main_before)
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main_before
+
+
+def test_progress_off_a_terminal_prints_pairs_per_second_and_the_eta(capsys):
+    progress = PairProgress(total=10, every=0.0)
+    progress.update(4)
+    progress.close()
+    line = capsys.readouterr().err
+    assert line.startswith("xdg: 4/10 pairs, ") and "pairs/s, ETA " in line
+    assert progress.rate() > 0
