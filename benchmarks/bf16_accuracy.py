@@ -48,9 +48,32 @@ def render_demo(folder: Path, num_images: int) -> list[tuple[str, str, int]]:
     return [(a, b, int(copy_seen[a] == copy_seen[b])) for a, b in itertools.combinations(names, 2)]
 
 
-def score(model, images: Path, pairs, resolution: int, dtype: str):
-    """p(match) per pair, and the features entering the head's last layer (fp32)."""
+VARIANTS = {
+    # The engine's bf16: weights cast once, bf16 residual stream.
+    "bf16": ("bf16", False),
+    # Linear weights bf16 under autocast, everything else (residual, norms) fp32.
+    "bf16, fp32 residual": ("fp32", True),
+    # The reference's GPU recipe: fp32 weights under bf16 autocast (fp32 residual stream).
+    "bf16 autocast (reference)": ("fp32", False),
+}
+
+
+def engine_for(model, variant: str) -> PairEngine:
+    if variant == "fp32":
+        return PairEngine(model, dtype="fp32")
+    dtype, bf16_linears = VARIANTS[variant]
     engine = PairEngine(model, dtype=dtype)
+    if dtype == "fp32":  # the two autocast variants (benchmark-only set-ups)
+        engine.amp = torch.bfloat16
+        for module in engine.da3.modules():
+            if bf16_linears and isinstance(module, torch.nn.Linear):
+                module.to(torch.bfloat16)
+    return engine
+
+
+def score(model, images: Path, pairs, resolution: int, variant: str):
+    """p(match) per pair, and the features entering the head's last layer (fp32)."""
+    engine = engine_for(model, variant)
     features = []
     last = engine.model.classifier.proj[-1]
     hook = last.register_forward_hook(lambda module, inputs, out: features.append(inputs[0]))
@@ -101,7 +124,8 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--images", type=int, default=12, help="demo cameras (pairs: n(n-1)/2)")
     parser.add_argument("--resolutions", type=int, nargs="*", default=[280, 560])
-    parser.add_argument("--steps", type=int, default=150, help="logistic-regression steps")
+    parser.add_argument("--steps", type=int, default=40, help="logistic-regression steps")
+    parser.add_argument("--variants", nargs="*", default=list(VARIANTS), help="bf16 set-ups")
     parser.add_argument("--tau", type=float, default=0.8)
     args = parser.parse_args()
     if args.device == "cpu":
@@ -116,22 +140,24 @@ def main() -> None:
         rows = render_demo(images, args.images)
         pairs = [(k, a, b) for k, (a, b, _) in enumerate(rows)]
         print(f"{len(pairs)} pairs of {args.images} demo images, {sum(r[2] for r in rows)} true")
-        header = "| px | p quantiles 0/10/50/90/100 % (fp32) | max abs(dp) | median abs(dp) |"
-        lines = [header + f" decisions flipped at tau {args.tau} |", "|---|---|---|---|---|"]
+        header = "| px | bf16 set-up | p quantiles 0/10/50/90/100 % (fp32) | max abs(dp) |"
+        header += f" median abs(dp) | decisions flipped at tau {args.tau} |"
+        lines = [header, "|---|---|---|---|---|---|"]
         for resolution in args.resolutions:
             p32, features = score(model, images, pairs, resolution, "fp32")
             if not args.no_fit and resolution == args.resolutions[0]:
                 fit_last_layer(model, features, [r[2] for r in rows], args.steps)
             p32 = head_p(model, features)  # with the fitted head (else: equal to the engine's)
-            p16, _ = score(model, images, pairs, resolution, "bf16")
-            dp = np.abs(p16 - p32)
-            flips = int(np.sum((p32 >= args.tau) != (p16 >= args.tau)))
             spread = "/".join(f"{q:.2f}" for q in np.quantile(p32, [0, 0.1, 0.5, 0.9, 1]))
-            lines.append(
-                f"| {resolution} | {spread} | {dp.max():.1e} | {np.median(dp):.1e} "
-                f"| {flips} of {len(pairs)} |"
-            )
-            print(lines[-1], flush=True)
+            for variant in args.variants:
+                p16, _ = score(model, images, pairs, resolution, variant)
+                dp = np.abs(p16 - p32)
+                flips = int(np.sum((p32 >= args.tau) != (p16 >= args.tau)))
+                lines.append(
+                    f"| {resolution} | {variant} | {spread} | {dp.max():.1e} "
+                    f"| {np.median(dp):.1e} | {flips} of {len(pairs)} |"
+                )
+                print(lines[-1], flush=True)
         print("\n".join(["", *lines]))
 
 

@@ -207,7 +207,7 @@ def main() -> None:
     type=click.Choice(["auto", "fp32", "bf16", "fp16"]),
     default="auto",
     show_default=True,
-    help="XDG compute precision (auto: bf16 on CUDA, fp16 before Ampere, fp32 on CPU).",
+    help="XDG compute precision (auto: bf16 on CUDA from Ampere, fp16 before; bf16 on a CPU with AMX or AVX512-BF16, else fp32).",
 )
 @click.option(
     "--cache-mem",

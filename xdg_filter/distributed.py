@@ -88,6 +88,10 @@ class ShardScorer:
         self.name = scorer.name
         self.note = f"shard {shard.index + 1}/{shard.count}; {getattr(scorer, 'note', '')}"
 
+    @property
+    def details(self) -> dict:
+        return getattr(self.scorer, "details", {})
+
     def score(self, inputs: ScoringInputs) -> PairScores:
         mine = shard_of(
             inputs.candidates, list(inputs.image_names), *dataclasses.astuple(self.shard)
@@ -146,7 +150,11 @@ class DistributedScorer:
 
     @property
     def details(self) -> dict:
-        return {"workers": self.worker.world_size, "images_on_several_workers": self.shared_images}
+        return {
+            **getattr(self.scorer, "details", {}),  # this rank's scorer: precision, threads
+            "workers": self.worker.world_size,
+            "images_on_several_workers": self.shared_images,
+        }
 
     def score(self, inputs: ScoringInputs) -> PairScores:
         import torch.distributed as dist

@@ -10,7 +10,7 @@ import textwrap
 import numpy as np
 import pytest
 import torch
-from conftest import random_pixels
+from conftest import keyed_pairs, random_pixels, run
 
 from xdg_filter.engine import MemoryImages, PairEngine
 
@@ -18,15 +18,10 @@ pytestmark = [
     pytest.mark.cuda,
     pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device"),
 ]
-PAIRS = [(0, 1), (0, 2), (1, 2), (3, 4), (2, 5), (0, 5), (4, 5), (1, 3)]
 
 
-def keyed_pairs():
-    return [(100 + k, f"{a:02d}.png", f"{b:02d}.png") for k, (a, b) in enumerate(PAIRS)]
-
-
-def run(engine: PairEngine, pixels) -> dict:
-    return {o.key: o.p_match for b in engine.score(keyed_pairs(), MemoryImages(pixels)) for o in b}
+def score_all(engine: PairEngine, pixels) -> dict:
+    return run(engine, keyed_pairs(), MemoryImages(pixels))
 
 
 @pytest.fixture(scope="module")
@@ -43,17 +38,17 @@ def cuda_xdg(sharp_xdg):
 
 @pytest.fixture(scope="module")
 def fp32_on_cuda(cuda_xdg, pixels):
-    return run(PairEngine(cuda_xdg, dtype="fp32", batch_size=3), pixels)
+    return score_all(PairEngine(cuda_xdg, dtype="fp32", batch_size=3), pixels)
 
 
 def test_fp32_on_cuda_equals_fp32_on_the_cpu(sharp_xdg, fp32_on_cuda, pixels):
-    cpu = run(PairEngine(sharp_xdg, dtype="fp32", batch_size=3), pixels)
+    cpu = score_all(PairEngine(sharp_xdg, dtype="fp32", batch_size=3), pixels)
     assert max(abs(cpu[k] - fp32_on_cuda[k]) for k in cpu) <= 1e-4
 
 
 @pytest.mark.parametrize("dtype", ["bf16", "fp16"])
 def test_reduced_precision_on_cuda_is_close_to_fp32(cuda_xdg, fp32_on_cuda, pixels, dtype):
-    got = run(PairEngine(cuda_xdg, dtype=dtype, batch_size=3), pixels)
+    got = score_all(PairEngine(cuda_xdg, dtype=dtype, batch_size=3), pixels)
     assert max(abs(got[k] - fp32_on_cuda[k]) for k in got) <= 0.02
 
 
@@ -81,7 +76,7 @@ def test_bf16_attention_runs_on_a_fused_sdpa_kernel(cuda_xdg, fp32_on_cuda, pixe
 
     backends = [SDPBackend.FLASH_ATTENTION, SDPBackend.EFFICIENT_ATTENTION]
     with sdpa_kernel(backends):
-        got = run(PairEngine(cuda_xdg, dtype="bf16", batch_size=3), pixels)
+        got = score_all(PairEngine(cuda_xdg, dtype="bf16", batch_size=3), pixels)
     assert max(abs(got[k] - fp32_on_cuda[k]) for k in got) <= 0.02
 
 
@@ -95,8 +90,8 @@ def test_uploads_go_through_pinned_host_memory(cuda_xdg, pixels):
 
 
 def test_torch_compile_on_cuda_gives_the_eager_scores(cuda_xdg, pixels):
-    eager = run(PairEngine(cuda_xdg, dtype="bf16", batch_size=4), pixels)
-    compiled = run(PairEngine(cuda_xdg, dtype="bf16", batch_size=4, compile=True), pixels)
+    eager = score_all(PairEngine(cuda_xdg, dtype="bf16", batch_size=4), pixels)
+    compiled = score_all(PairEngine(cuda_xdg, dtype="bf16", batch_size=4, compile=True), pixels)
     assert max(abs(eager[k] - compiled[k]) for k in eager) <= 5e-3
 
 

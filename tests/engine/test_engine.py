@@ -5,21 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import R, random_pixels
+from conftest import R, keyed_pairs, random_pixels, run
 
 from xdg_filter.engine import FolderImages, MemoryImages, PairEngine
 from xdg_filter.engine.batching import auto_batch_size, bytes_per_pair
 from xdg_filter.model.preprocess import to_tensor
-
-PAIRS = [(0, 1), (0, 2), (1, 2), (3, 4), (2, 5), (0, 5), (4, 5), (1, 3)]
-
-
-def keyed_pairs(edges=PAIRS):
-    return [(100 + k, f"{a:02d}.png", f"{b:02d}.png") for k, (a, b) in enumerate(edges)]
-
-
-def run(engine: PairEngine, pairs, images) -> dict:
-    return {o.key: o.p_match for batch in engine.score(pairs, images) for o in batch}
 
 
 def uncached_p(model, pixels, pairs) -> dict:

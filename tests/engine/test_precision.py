@@ -7,22 +7,16 @@ import os
 
 import pytest
 import torch
-from conftest import random_pixels
+from conftest import keyed_pairs, random_pixels, run
 
 from xdg_filter.engine import MemoryImages, PairEngine
 from xdg_filter.engine.threads import available_cores, lower_thread_priority, set_compute_threads
 from xdg_filter.model.precision import cpu_has_native_bf16, precision_name, resolve_dtype
 from xdg_filter.scorers.xdg import PairProgress
 
-PAIRS = [(0, 1), (0, 2), (1, 2), (3, 4), (2, 5), (0, 5), (4, 5), (1, 3)]
 
-
-def keyed_pairs():
-    return [(100 + k, f"{a:02d}.png", f"{b:02d}.png") for k, (a, b) in enumerate(PAIRS)]
-
-
-def run(engine: PairEngine, pixels) -> dict:
-    return {o.key: o.p_match for b in engine.score(keyed_pairs(), MemoryImages(pixels)) for o in b}
+def score_all(engine: PairEngine, pixels) -> dict:
+    return run(engine, keyed_pairs(), MemoryImages(pixels))
 
 
 @pytest.fixture(scope="module")
@@ -52,8 +46,8 @@ def test_bf16_cache_entries_are_bf16_and_half_the_fp32_bytes(sharp_xdg, pixels):
 
 
 def test_bf16_p_match_is_close_to_fp32(sharp_xdg, pixels):
-    fp32 = run(PairEngine(sharp_xdg, dtype="fp32", batch_size=3), pixels)
-    bf16 = run(PairEngine(sharp_xdg, dtype="bf16", batch_size=3), pixels)
+    fp32 = score_all(PairEngine(sharp_xdg, dtype="fp32", batch_size=3), pixels)
+    bf16 = score_all(PairEngine(sharp_xdg, dtype="bf16", batch_size=3), pixels)
     assert bf16.keys() == fp32.keys()
     assert max(abs(bf16[k] - fp32[k]) for k in fp32) <= 5e-3  # 7e-4 measured
     assert len({round(p, 3) for p in bf16.values()}) > 4  # still tells the pairs apart

@@ -19,10 +19,10 @@ the benchmark measured max |dp| <= 2e-7 on random weights).
 bf16, on the CPU and on CUDA alike: the backbone's weights are cast to bf16 once, here, and it
 runs in bf16 end to end -- GEMMs, SDPA, norms, the residual stream and the prefix cache -- with
 no autocast re-casting weights on every call (autocast caches no casts under inference_mode).
-The fusion MLP and head (under 1 % of the FLOPs) stay fp32 on fp32 camera tokens, so the
-logits are not rounded to bf16. The accuracy this costs is measured in the README ("bf16 on
-the CPU"). fp16 (CUDA before Ampere) keeps fp32 weights under autocast instead: fp16 cannot
-hold the residual stream's range.
+The fusion MLP and head (under 1 % of the FLOPs) run in fp32 on fp32 camera tokens in every
+precision, so the logits are not rounded to bf16 or fp16. The accuracy this costs is measured
+in the README ("bf16 on the CPU"). fp16 (CUDA before Ampere) keeps fp32 weights under autocast
+instead: fp16 cannot hold the residual stream's range.
 """
 
 from __future__ import annotations
@@ -199,7 +199,8 @@ class PairEngine:
     def _uncompiled_pair_probabilities(self, tokens: Tensor, index_a, index_b) -> Tensor:
         """(P,) p(match) of the pairs (index_a[i], index_b[i]) of ``tokens``."""
         stages = [stage.float() for stage in self.camera_tokens(tokens, index_a, index_b)]
-        logits = self.model.classifier(self.model.fuse(stages))
+        with torch.autocast(self.device.type, enabled=False):  # the head in fp32 always
+            logits = self.model.classifier(self.model.fuse(stages))
         return logits.float().softmax(dim=-1)[:, MATCH_CLASS]
 
     def _last_camera_tokens(self, state: BlockState) -> Tensor:
