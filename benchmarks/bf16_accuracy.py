@@ -1,18 +1,19 @@
 """bf16 against fp32 on a checkpoint whose p(match) spread over [0, 1]: |dp| and flipped decisions.
 
     python benchmarks/bf16_accuracy.py                               # CPU: random Base, head fitted
-    python benchmarks/bf16_accuracy.py --weights xdg.pth --no-fit --device cuda
+    python benchmarks/bf16_accuracy.py --weights xdg.pth --fit none --device cuda
 
 A random checkpoint puts every p near one value (0.47 for bench_xdg's), where bf16 rounding
 cannot show in the decisions. So the last layer of the head (``classifier.proj[4]``, 768 -> 2)
-is fitted, by logistic regression on the frozen fp32 features of the demo scene's labelled
-pairs (label 1 when both cameras see the same building copy, ``Scene.copy_fractions``), with
-early stopping so that the logits spread over about +-4 instead of saturating. (Fine-tuning
-the whole model with ``xdg-filter train`` from random weights did not separate the pairs in one
-epoch of 17 minutes on 2 shared cores: validation AP 0.48.) Every pair of the demo's images is
-then scored by the engine in fp32 and in bf16, at each resolution (the head fitted at the
-first); printed: the spread of p, max and median |dp| and the keep/remove decisions that differ
-at tau. fp32 p are the fitted head applied to the fp32 features of the same pass.
+is fitted on the frozen fp32 features of the demo scene's labelled pairs (label 1 when both
+cameras see the same building copy, ``Scene.copy_fractions``): ``--fit mean-difference`` (the
+default) or ``--fit logistic`` (a worst case; see ``fit_last_layer``). Fine-tuning the whole
+model with ``xdg-filter train`` from random weights did not separate the pairs in one epoch
+(17 minutes on 2 shared cores, validation AP 0.48), so it is not what this uses. Every pair of
+the demo's images is then scored by the engine in fp32 and in each bf16 set-up (``VARIANTS``)
+at each resolution (the head fitted at the first); printed: the spread of p, max and median
+|dp| and the keep/remove decisions that differ at tau. The fp32 p are the fitted head applied
+to the fp32 features of the same pass.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from xdg_filter.demo.scene import SceneOptions, make_scene  # noqa: E402
 from xdg_filter.engine import FolderImages, PairEngine  # noqa: E402
 from xdg_filter.engine.threads import set_compute_threads  # noqa: E402
+from xdg_filter.model.da3 import BlockState  # noqa: E402
 from xdg_filter.model.random_weights import randomise_  # noqa: E402
 from xdg_filter.model.xdg import MATCH_CLASS, XDGClassifier, XDGConfig  # noqa: E402
 
@@ -48,32 +50,40 @@ def render_demo(folder: Path, num_images: int) -> list[tuple[str, str, int]]:
     return [(a, b, int(copy_seen[a] == copy_seen[b])) for a, b in itertools.combinations(names, 2)]
 
 
-VARIANTS = {
-    # The engine's bf16: weights cast once, bf16 residual stream.
-    "bf16": ("bf16", False),
-    # Linear weights bf16 under autocast, everything else (residual, norms) fp32.
-    "bf16, fp32 residual": ("fp32", True),
-    # The reference's GPU recipe: fp32 weights under bf16 autocast (fp32 residual stream).
-    "bf16 autocast (reference)": ("fp32", False),
-}
+class BF16ResidualEngine(PairEngine):
+    """Benchmark-only: the whole backbone in bf16, the residual stream and cache included, no
+    autocast (25 % faster than the engine's bf16 at 560 px on 2 cores)."""
+
+    def __init__(self, model):
+        super().__init__(model, dtype="fp32")
+        self.da3.to(torch.bfloat16)
+
+    def role_tokens(self, images):
+        images = images.float() / 255 if images.dtype == torch.uint8 else images.float()
+        images = ((images - self.model.mean) / self.model.std).to(torch.bfloat16)
+        alt_start = self.da3.config.alt_start
+        state = self.da3.run_blocks(self.da3.embed(images[:, None]), alt_start)
+        both_roles = BlockState(state.tokens.expand(-1, 2, -1, -1), state.grid, alt_start)
+        return self.da3.run_blocks(both_roles, alt_start + 1).tokens
 
 
-def engine_for(model, variant: str) -> PairEngine:
-    if variant == "fp32":
-        return PairEngine(model, dtype="fp32")
-    dtype, bf16_linears = VARIANTS[variant]
-    engine = PairEngine(model, dtype=dtype)
-    if dtype == "fp32":  # the two autocast variants (benchmark-only set-ups)
-        engine.amp = torch.bfloat16
-        for module in engine.da3.modules():
-            if bf16_linears and isinstance(module, torch.nn.Linear):
-                module.to(torch.bfloat16)
+def reference_autocast_engine(model) -> PairEngine:
+    """The reference's GPU recipe: fp32 weights under bf16 autocast (re-cast every call)."""
+    engine = PairEngine(model, dtype="fp32")
+    engine.amp = torch.bfloat16
     return engine
+
+
+VARIANTS = {
+    "bf16 (engine: bf16 matmuls, fp32 residual)": lambda model: PairEngine(model, dtype="bf16"),
+    "bf16 residual stream": BF16ResidualEngine,
+    "fp32 weights under bf16 autocast (reference)": reference_autocast_engine,
+}
 
 
 def score(model, images: Path, pairs, resolution: int, variant: str):
     """p(match) per pair, and the features entering the head's last layer (fp32)."""
-    engine = engine_for(model, variant)
+    engine = PairEngine(model, dtype="fp32") if variant == "fp32" else VARIANTS[variant](model)
     features = []
     last = engine.model.classifier.proj[-1]
     hook = last.register_forward_hook(lambda module, inputs, out: features.append(inputs[0]))
@@ -86,22 +96,35 @@ def score(model, images: Path, pairs, resolution: int, variant: str):
     return np.array([p[k] for k, _, _ in pairs]), torch.stack([by_key[k] for k, _, _ in pairs])
 
 
-def fit_last_layer(model: XDGClassifier, features: torch.Tensor, labels, steps: int) -> None:
-    """Logistic regression of ``labels`` on ``features``, ``steps`` Adam steps from zero (early
-    stopping keeps the logits moderate), written into the 2-class last layer."""
-    mean, std = features.mean(0), features.std(0) + 1e-6
-    x = (features - mean) / std
+def fit_last_layer(model: XDGClassifier, features: torch.Tensor, labels, fit: str, steps: int):
+    """Write a 2-class last layer fitted to ``labels`` on ``features``.
+
+    'mean-difference': the direction between the two classes' mean features (the directions
+    in which pairs really differ), scaled so that 90 % of the logits lie within +-4 and
+    centred on the median -- a head that separates without amplifying the directions in
+    which features barely vary. 'logistic': logistic regression on standardised features
+    (``steps`` Adam steps from zero), which divides by each feature's spread and so amplifies
+    the directions where random-weight features barely differ between pairs: a worst case.
+    """
     y = torch.tensor(labels, dtype=torch.float32)
-    w = torch.zeros(x.shape[1], requires_grad=True)
-    b = torch.zeros((), requires_grad=True)
-    optimiser = torch.optim.Adam([w, b], lr=0.01)
-    for _ in range(steps):
-        optimiser.zero_grad()
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(x @ w + b, y)
-        loss.backward()
-        optimiser.step()
+    if fit == "mean-difference":
+        weight = features[y == 1].mean(0) - features[y == 0].mean(0)
+        logits = features @ weight
+        weight = weight * 4 / (logits - logits.median()).abs().quantile(0.9)
+        bias = -(features @ weight).median()
+    else:
+        mean, std = features.mean(0), features.std(0) + 1e-6
+        x = (features - mean) / std
+        w = torch.zeros(x.shape[1], requires_grad=True)
+        b = torch.zeros((), requires_grad=True)
+        optimiser = torch.optim.Adam([w, b], lr=0.01)
+        for _ in range(steps):
+            optimiser.zero_grad()
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(x @ w + b, y)
+            loss.backward()
+            optimiser.step()
+        weight, bias = (w / std).detach(), (b - (w * mean / std).sum()).detach()
     with torch.no_grad():
-        weight, bias = w / std, b - (w * mean / std).sum()
         last = model.classifier.proj[-1]
         # softmax over (z0, z1) = sigmoid(z1 - z0): put half the logit on each class.
         signs = torch.tensor([-0.5, 0.5]) * (1 if MATCH_CLASS == 1 else -1)
@@ -120,7 +143,9 @@ def head_p(model: XDGClassifier, features: torch.Tensor) -> np.ndarray:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--weights", type=Path, help="an XDG checkpoint (default: random Base)")
-    parser.add_argument("--no-fit", action="store_true", help="keep the checkpoint's head")
+    parser.add_argument(
+        "--fit", choices=["mean-difference", "logistic", "none"], default="mean-difference"
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--images", type=int, default=12, help="demo cameras (pairs: n(n-1)/2)")
     parser.add_argument("--resolutions", type=int, nargs="*", default=[280, 560])
@@ -145,8 +170,8 @@ def main() -> None:
         lines = [header, "|---|---|---|---|---|---|"]
         for resolution in args.resolutions:
             p32, features = score(model, images, pairs, resolution, "fp32")
-            if not args.no_fit and resolution == args.resolutions[0]:
-                fit_last_layer(model, features, [r[2] for r in rows], args.steps)
+            if args.fit != "none" and resolution == args.resolutions[0]:
+                fit_last_layer(model, features, [r[2] for r in rows], args.fit, args.steps)
             p32 = head_p(model, features)  # with the fitted head (else: equal to the engine's)
             spread = "/".join(f"{q:.2f}" for q in np.quantile(p32, [0, 0.1, 0.5, 0.9, 1]))
             for variant in args.variants:

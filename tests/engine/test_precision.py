@@ -1,5 +1,6 @@
-"""The engine's bf16 path (one code path for the CPU and CUDA): weights cast once, bf16 end to
-end, head in fp32; and the CPU thread and progress settings around it."""
+"""The engine's bf16 path (one code path for the CPU and CUDA): matmul weights cast once, GEMMs
+and attention in bf16, residual stream, cache and head in fp32; and the CPU thread and progress
+settings around it."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import os
 import pytest
 import torch
 from conftest import keyed_pairs, random_pixels, run
+from torch import nn
 
 from xdg_filter.engine import MemoryImages, PairEngine
 from xdg_filter.engine.threads import available_cores, lower_thread_priority, set_compute_threads
@@ -24,25 +26,27 @@ def pixels():
     return random_pixels(6)
 
 
-def test_bf16_casts_the_backbone_once_and_keeps_the_head_in_fp32(sharp_xdg):
+def test_bf16_casts_the_matmul_weights_once_and_keeps_norms_and_head_in_fp32(sharp_xdg):
     engine = PairEngine(sharp_xdg, dtype="bf16")
-    assert {p.dtype for p in engine.da3.parameters()} == {torch.bfloat16}
+    matmuls = [m for m in engine.da3.modules() if isinstance(m, (nn.Linear, nn.Conv2d))]
+    assert {p.dtype for m in matmuls for p in m.parameters()} == {torch.bfloat16}
+    norms = [m for m in engine.da3.modules() if isinstance(m, nn.LayerNorm)]
+    assert {p.dtype for m in norms for p in m.parameters()} == {torch.float32}
     head = [*engine.model.raw_agg_mlp.parameters(), *engine.model.classifier.parameters()]
     assert {p.dtype for p in head} == {torch.float32}
-    assert engine.amp is None  # no autocast: nothing is re-cast per call
+    assert engine.amp is torch.bfloat16  # autocast then casts activations only
     assert {p.dtype for p in sharp_xdg.parameters()} == {torch.float32}  # the caller's model
 
 
-def test_bf16_cache_entries_are_bf16_and_half_the_fp32_bytes(sharp_xdg, pixels):
-    sizes = {}
-    for dtype in ("fp32", "bf16"):
-        engine = PairEngine(sharp_xdg, dtype=dtype, batch_size=8)
-        image = torch.from_numpy(pixels["00.png"]).permute(2, 0, 1)[None]
-        with torch.inference_mode():
-            tokens = engine.role_tokens(image)
-        assert tokens.dtype == engine.token_dtype
-        sizes[dtype] = tokens.element_size()
-    assert sizes == {"fp32": 4, "bf16": 2}
+@pytest.mark.parametrize("dtype", ["fp32", "bf16"])
+def test_the_residual_stream_and_the_cache_stay_fp32(sharp_xdg, pixels, dtype):
+    engine = PairEngine(sharp_xdg, dtype=dtype, batch_size=8)
+    image = torch.from_numpy(pixels["00.png"]).permute(2, 0, 1)[None]
+    with torch.inference_mode(), engine._autocast():
+        tokens = engine.role_tokens(image)
+        stages = engine.camera_tokens(tokens, torch.tensor([0]), torch.tensor([0]))
+    assert tokens.dtype == torch.float32
+    assert {stage.dtype for stage in stages} == {torch.float32}
 
 
 def test_bf16_p_match_is_close_to_fp32(sharp_xdg, pixels):

@@ -1,10 +1,9 @@
 """Memory sizing: the prefix-cache budget and the pairs per forward pass, from free memory.
 
-A pair runs as 2 two-view groups (both orders), so its activations are 4 views of (N, C)
+A pair runs as 2 two-view groups (both orders), so its activations are 4 views of (N, C) fp32
 tokens per block; the peak inside a block holds about 16 such tensors (input, norm, q/k/v,
 attention output, residual, the 4C-wide MLP hidden, autocast copies), which is what
-``bytes_per_pair`` counts: 4 * 16 * N * C * element bytes, 315 MB for DA3-Base at 560 x 560
-in fp32 and half that in bf16.
+``bytes_per_pair`` counts: 4 * 16 * N * C * 4 bytes, 315 MB for DA3-Base at 560 x 560.
 """
 
 from __future__ import annotations
@@ -46,15 +45,13 @@ def default_cache_mem(device: torch.device) -> int:
     return quarter if device.type == "cuda" else min(quarter, 8 * GIB)
 
 
-def bytes_per_pair(tokens: int, dim: int, element_size: int = 4) -> int:
-    """Peak activation bytes of one pair (both orders) inside a block."""
-    return 4 * ACTIVATION_COPIES * tokens * dim * element_size
+def bytes_per_pair(tokens: int, dim: int) -> int:
+    """Peak activation bytes of one pair (both orders) inside a block, fp32."""
+    return 4 * ACTIVATION_COPIES * tokens * dim * 4
 
 
-def auto_batch_size(
-    device: torch.device, tokens: int, dim: int, cache_mem: int, element_size: int = 4
-) -> int:
+def auto_batch_size(device: torch.device, tokens: int, dim: int, cache_mem: int) -> int:
     """Pairs per forward pass: what half the memory left beside the cache budget holds."""
     spare = max(0, free_memory_bytes(device) - cache_mem) // 2
     limit = CUDA_MAX_BATCH if device.type == "cuda" else CPU_MAX_BATCH
-    return max(1, min(limit, spare // bytes_per_pair(tokens, dim, element_size)))
+    return max(1, min(limit, spare // bytes_per_pair(tokens, dim)))

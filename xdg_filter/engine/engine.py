@@ -16,13 +16,15 @@ What the plain ``XDGClassifier.predict`` path computes per pair, and what the en
 In fp32 the probabilities equal ``predict``'s to within 1e-5 (GEMM batch-shape round-off only;
 the benchmark measured max |dp| <= 2e-7 on random weights).
 
-bf16, on the CPU and on CUDA alike: the backbone's weights are cast to bf16 once, here, and it
-runs in bf16 end to end -- GEMMs, SDPA, norms, the residual stream and the prefix cache -- with
-no autocast re-casting weights on every call (autocast caches no casts under inference_mode).
-The fusion MLP and head (under 1 % of the FLOPs) run in fp32 on fp32 camera tokens in every
-precision, so the logits are not rounded to bf16 or fp16. The accuracy this costs is measured
-in the README ("bf16 on the CPU"). fp16 (CUDA before Ampere) keeps fp32 weights under autocast
-instead: fp16 cannot hold the residual stream's range.
+Reduced precision (bf16, or fp16 on CUDA before Ampere), one code path for the CPU and CUDA:
+the backbone's matmul weights (every Linear, the patch-embedding Conv2d) are cast once, here,
+and the backbone runs under autocast, which then casts only activations -- autocast keeps no
+cast cache under inference_mode, so with fp32 weights it would re-cast all 86 M of them on
+every call. GEMMs and SDPA run in bf16; LayerNorm, RoPE, LayerScale and the residual stream
+(and so the prefix cache) stay fp32, as under the reference's autocast: a bf16 residual stream
+ran 25 % faster but, on a head fitted to separate the demo's pairs, gave 4x the median |dp| of
+this set-up and flipped 3 of 45 decisions instead of 1 (README, "bf16 on the CPU"). The fusion
+MLP and head (under 1 % of the FLOPs) run in fp32 on fp32 camera tokens in every precision.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from xdg_filter.engine.batching import auto_batch_size, default_cache_mem
 from xdg_filter.engine.loader import ImageSource
@@ -80,10 +82,11 @@ class PairEngine:
         merge_lora(self.model)  # in fp32, before any cast
         self.model.eval().requires_grad_(False)
         self.da3 = self.model.da3
-        # The backbone's tokens (and cache entries) are in token_dtype; fp16 runs under autocast.
-        self.amp = torch.float16 if self.dtype == torch.float16 else None
-        self.token_dtype = torch.bfloat16 if self.dtype == torch.bfloat16 else torch.float32
-        self.da3.to(self.token_dtype)
+        self.amp = None if self.dtype == torch.float32 else self.dtype  # the autocast dtype
+        if self.amp is not None:
+            for module in self.da3.modules():
+                if isinstance(module, (nn.Linear, nn.Conv2d)):
+                    module.to(self.amp)
         config = self.da3.config
         self.first_pair_block = config.alt_start + 1
         self.last_block = max(config.out_layers)
@@ -104,8 +107,7 @@ class PairEngine:
         patches = (resolution // self.da3.config.patch_size) ** 2
         if self.batch_size is not None:
             return self.batch_size
-        tokens, dim, size = 1 + patches, self.da3.config.embed_dim, self.token_dtype.itemsize
-        return auto_batch_size(self.device, tokens, dim, self.cache_mem, size)
+        return auto_batch_size(self.device, 1 + patches, self.da3.config.embed_dim, self.cache_mem)
 
     def score(
         self,
@@ -173,16 +175,16 @@ class PairEngine:
         return host.pin_memory() if self.device.type == "cuda" else host
 
     def role_tokens(self, images: Tensor) -> Tensor:
-        """images (M, 3, R, R) uint8 or [0, 1] -> (M, 2, N, C) tokens (``token_dtype``) after
-        block alt_start, with view role 0 (reference camera token) and 1 (other view)."""
+        """images (M, 3, R, R) uint8 or [0, 1] -> (M, 2, N, C) fp32 tokens after block
+        alt_start, with view role 0 (reference camera token) and 1 (other view)."""
         images = images.float() / 255 if images.dtype == torch.uint8 else images.float()
-        images = ((images - self.model.mean) / self.model.std).to(self.token_dtype)
+        images = (images - self.model.mean) / self.model.std
         alt_start = self.da3.config.alt_start
         state = self.da3.run_blocks(self.da3.embed(images[:, None]), alt_start)
         # As a two-view group, view 0 gets the reference token and view 1 the other one; the
         # block is local, so the two copies never see each other.
         both_roles = BlockState(state.tokens.expand(-1, 2, -1, -1), state.grid, alt_start)
-        return self.da3.run_blocks(both_roles, alt_start + 1).tokens
+        return self.da3.run_blocks(both_roles, alt_start + 1).tokens.float()
 
     def camera_tokens(self, tokens: Tensor, index_a: Tensor, index_b: Tensor) -> list[Tensor]:
         """tokens (U, 2, N, C) from ``role_tokens``; pairs (index_a[i], index_b[i]) -> per stage

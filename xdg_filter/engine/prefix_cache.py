@@ -2,8 +2,8 @@
 
 Blocks 0 .. alt_start-1 see one image alone, and block alt_start differs between images only by
 the camera token that replaced the cls token (reference or other view), so its output can be
-kept per (image, role): an entry is a (2, N, C) tensor in the engine's token dtype (fp32, or
-bf16 when the backbone runs in bf16: half the memory), role 0 = reference view.
+kept per (image, role): an entry is a (2, N, C) fp32 tensor, role 0 = reference view. The
+residual stream is fp32 even under autocast, so entries are kept in fp32 (the DA3 notes, §5).
 
 Eviction follows Belady's rule -- drop the entry whose next use is farthest away -- which is
 optimal when the future is known, as it is here (``Schedule.next_use``). Entries with no future
