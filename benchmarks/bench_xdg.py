@@ -199,6 +199,8 @@ def naive(model, folder: Path, pairs, resolution: int) -> dict:
 
 
 def engine(model, folder: Path, pairs, resolution: int, args, dtype, compile=False):
+    if dtype == "fp32":  # a bf16 engine turned TF32 on for the process: fp32 means fp32 here
+        torch.set_float32_matmul_precision("highest")
     run = PairEngine(
         model, batch_size=args.batch_size, cache_mem=args.cache_mem, dtype=dtype, compile=compile
     )
