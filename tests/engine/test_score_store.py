@@ -83,19 +83,20 @@ def test_a_run_killed_mid_scoring_resumes_without_rescoring(weights, image_folde
         candidates = [CandidatePair(*c) for c in {[tuple(c) for c in CANDIDATES]!r}]
         folder = Path({str(image_folder)!r})
         inputs = ScoringInputs(candidates, folder.parent / "database.db", folder)
-        XDGScorer(weights={str(weights)!r}, device="cpu", resolution={R}, batch_size=2).score(
-            inputs
-        )
+        XDGScorer(
+            weights={str(weights)!r}, device="cpu", resolution={R}, batch_size=2, dtype="fp32"
+        ).score(inputs)
     """)
     killed = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True)
     assert killed.returncode == -signal.SIGKILL, killed.stderr
     with ScoreStore(store_path_for(image_folder.parent / "database.db"), "?", R) as store:
         assert len(store) == 4  # two batches of two pairs survived the kill
-    resumed = XDGScorer(weights=weights, device="cpu", resolution=R, batch_size=2)
+    # fp32: the resumed and the fresh run batch the pairs differently, bf16 would round apart
+    resumed = XDGScorer(weights=weights, device="cpu", resolution=R, batch_size=2, dtype="fp32")
     computed = spy_on_engine(resumed)
     scores = resumed.score(inputs(image_folder))
     assert len(computed) == len(CANDIDATES) - 4
-    fresh = XDGScorer(weights=weights, device="cpu", resolution=R, score_cache=False)
+    fresh = XDGScorer(weights=weights, device="cpu", resolution=R, score_cache=False, dtype="fp32")
     assert scores.p_match == pytest.approx(fresh.score(inputs(image_folder)).p_match, abs=1e-6)
 
 

@@ -135,7 +135,7 @@ def test_weights_given_as_a_path_are_loaded_and_used(model, images, tmp_path):
     path = tmp_path / "xdg.pth"
     torch.save({"dec": model.state_dict()}, path)
     scorer = XDGScorer.from_options(
-        ScorerOptions(weights=path, device="cpu", resolution=R), required=True
+        ScorerOptions(weights=path, device="cpu", resolution=R, dtype="fp32"), required=True
     )
     scores = scorer.score(inputs(images, CANDIDATES[:1]))
     assert str(path) in scorer.note
