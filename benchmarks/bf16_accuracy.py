@@ -83,6 +83,8 @@ VARIANTS = {
 
 def score(model, images: Path, pairs, resolution: int, variant: str):
     """p(match) per pair, and the features entering the head's last layer (fp32)."""
+    if variant == "fp32":  # a bf16 engine turned TF32 on for the process (CUDA): not here
+        torch.set_float32_matmul_precision("highest")
     engine = PairEngine(model, dtype="fp32") if variant == "fp32" else VARIANTS[variant](model)
     features = []
     last = engine.model.classifier.proj[-1]

@@ -42,6 +42,8 @@ def xdg_args(demo_scene, small_weights, threshold):
         small_weights,
         "--resolution",
         RESOLUTION,
+        "--dtype",  # one rank's batches differ from one process's: bf16 would round apart
+        "fp32",
         "-t",
         threshold,
     ]
