@@ -53,7 +53,7 @@ def test_bf16_p_match_is_close_to_fp32(sharp_xdg, pixels):
     fp32 = score_all(PairEngine(sharp_xdg, dtype="fp32", batch_size=3), pixels)
     bf16 = score_all(PairEngine(sharp_xdg, dtype="bf16", batch_size=3), pixels)
     assert bf16.keys() == fp32.keys()
-    assert max(abs(bf16[k] - fp32[k]) for k in fp32) <= 5e-3  # 7e-4 measured
+    assert max(abs(bf16[k] - fp32[k]) for k in fp32) <= 5e-3  # bf16 rounding, not 1e-5
     assert len({round(p, 3) for p in bf16.values()}) > 4  # still tells the pairs apart
 
 
