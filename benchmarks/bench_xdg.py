@@ -13,7 +13,8 @@ Then, per config@resolution, on one pair graph:
     (``XDGClassifier.predict``, fp32), LoRA unmerged, both images decoded for every pair;
 (b) the engine (``xdg_filter.engine.PairEngine``) in each ``--dtypes``: prefix cache, merged
     LoRA, batched both-order passes, thread-pool decoding, its construction (copy, merge, cast)
-    included in its time; with ``--compile`` also through ``torch.compile``.
+    included in its time; with ``--compile`` the reduced precisions also through
+    ``torch.compile`` (its warm-up printed, not timed).
 
 The pair graph: ``--images`` images on a ring, each paired with its ``--degree`` nearest, in a
 shuffled database order; images are random 640 x 480 JPEGs on disk; the model is XDG with every
@@ -237,7 +238,7 @@ def main() -> None:
     parser.add_argument("--cache-mem", type=int, help="engine prefix-cache bytes (default auto)")
     parser.add_argument("--workers", type=int, default=4, help="engine decode threads")
     parser.add_argument("--dtypes", nargs="*", default=["fp32", "bf16"], help="engine dtypes")
-    parser.add_argument("--compile", action="store_true", help="also the engine compiled")
+    parser.add_argument("--compile", action="store_true", help="also bf16/fp16 compiled")
     parser.add_argument("--peak-tflops", type=float, help="device bf16 dense peak")
     parser.add_argument("--target-ms", type=float, help="print ms/pair against this target")
     args = parser.parse_args()
@@ -271,7 +272,7 @@ def main() -> None:
               + ", ".join(f"{d} {r:.2f} TFLOP/s" for d, r in roof.items()), flush=True)  # fmt: skip
         graph = f"{images}img x{min(degree, images - 1)} ={len(pairs)}p"
         runs = [(d, False) for d in args.dtypes]
-        runs += [(d, True) for d in args.dtypes if args.compile]
+        runs += [(d, True) for d in args.dtypes if args.compile and d != "fp32"]
         with tempfile.TemporaryDirectory() as tmp:
             folder = Path(tmp)
             write_images(folder, images)

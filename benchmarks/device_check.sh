@@ -77,10 +77,10 @@ print("flash SDPA", torch.backends.cuda.flash_sdp_enabled(),
 EOF
 
 section "2. CUDA-only tests (pytest -m cuda)"
-run_step "cuda tests" "${LIMIT_TESTS:-180}" "$PY" -m pytest -m cuda -q -rs tests/engine/test_cuda.py
+run_step "cuda tests" "${LIMIT_TESTS:-150}" "$PY" -m pytest -m cuda -q -rs tests/engine/test_cuda.py
 
 section "3. bench_xdg.py: DA3-Base @ 560, target <= 3.2 ms/pair (H100)"
-run_step "bench_xdg" "${LIMIT_BENCH:-180}" "$PY" benchmarks/bench_xdg.py --device cuda \
+run_step "bench_xdg" "${LIMIT_BENCH:-210}" "$PY" benchmarks/bench_xdg.py --device cuda \
     --configs base@560 --images 64 --degree 10 --naive-pairs 4 --dtypes fp32 bf16 --compile \
     --target-ms 3.2
 
