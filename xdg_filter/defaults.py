@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 DEFAULT_THRESHOLD = 0.8  # tau: a pair is removed iff p(match) < tau (the paper's setting)
 DEFAULT_MIN_INLIERS = 15  # IncrementalPipelineOptions.min_num_matches: the mapper ignores fewer
 DEFAULT_LOCK_TIMEOUT = 5.0  # seconds to wait for another process's write lock
 DEFAULT_RESOLUTION = 560  # the released XDG inference config: 560 x 560 = 40 x 40 patches
+
+
+def score_store_path(database: str | Path) -> Path:
+    """Where the XDG scorer keeps its resumable scores by default: beside the database."""
+    database = Path(database)
+    return database.with_name(database.name + ".xdg-scores.sqlite")

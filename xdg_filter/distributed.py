@@ -70,7 +70,11 @@ class DistributedScorer:
 
     @property
     def details(self) -> dict:
-        return {"workers": self.worker.world_size, "images_on_several_workers": self.shared_images}
+        return {
+            **getattr(self.scorer, "details", {}),  # this rank's scorer: precision, threads
+            "workers": self.worker.world_size,
+            "images_on_several_workers": self.shared_images,
+        }
 
     def score(self, inputs: ScoringInputs) -> PairScores:
         import torch.distributed as dist

@@ -23,15 +23,10 @@ from pathlib import Path
 
 from xdg_filter.colmap.sqlite_files import side_files
 from xdg_filter.colmap.undo_log import lock_path, undo_log_path
+from xdg_filter.defaults import score_store_path
 from xdg_filter.errors import OutputError, UsageError
 
 PICTURE_SUFFIXES = (".png", ".jpg", ".jpeg")
-SCORE_STORE_SUFFIX = ".xdg-scores.sqlite"
-
-
-def default_score_store(database: Path) -> Path:
-    """Where the XDG scorer keeps its resumable scores unless told otherwise."""
-    return database.with_name(database.name + SCORE_STORE_SUFFIX)
 
 
 @dataclass(frozen=True)
@@ -60,7 +55,7 @@ def protected_files(
     add(Path(os.path.realpath(database)), "the database")
     add(undo_log_path(database), "the undo log")
     protected.setdefault(os.path.realpath(lock_path(database)), "the undo lock file")
-    add(default_score_store(database), "the score store")
+    add(score_store_path(database), "the score store")
     if score_store is not None:
         add(score_store, "the score store")
     for path in inputs:

@@ -14,9 +14,17 @@ What the plain ``XDGClassifier.predict`` path computes per pair, and what the en
   pairs while cached.
 
 In fp32 the probabilities equal ``predict``'s to within 1e-5 (GEMM batch-shape round-off only;
-the benchmark measured max |dp| <= 2e-7 on random weights). Under bf16 autocast the two paths
-round differently (different GEMM shapes, the cache kept in fp32), so agreement is at bf16
-level, not bit-exact; that tolerance has not been measured yet (no GPU here).
+the benchmark measured max |dp| <= 2e-7 on random weights).
+
+Reduced precision (bf16, or fp16 on CUDA before Ampere), one code path for the CPU and CUDA:
+the backbone's matmul weights (every Linear, the patch-embedding Conv2d) are cast once, here,
+and the backbone runs under autocast, which then casts only activations -- autocast keeps no
+cast cache under inference_mode, so with fp32 weights it would re-cast all 86 M of them on
+every call. GEMMs and SDPA run in bf16; LayerNorm, RoPE, LayerScale and the residual stream
+(and so the prefix cache) stay fp32, as under the reference's autocast: a bf16 residual stream
+ran 25 % faster but, on a head fitted to separate the demo's pairs, gave 4x the median |dp| of
+this set-up and flipped 3 of 45 decisions instead of 1 (README, "bf16 on the CPU"). The fusion
+MLP and head (under 1 % of the FLOPs) run in fp32 on fp32 camera tokens in every precision.
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from xdg_filter.engine.batching import auto_batch_size, default_cache_mem
 from xdg_filter.engine.loader import ImageSource
@@ -36,7 +44,8 @@ from xdg_filter.engine.schedule import Schedule
 from xdg_filter.errors import ImageError
 from xdg_filter.model.da3 import BlockState
 from xdg_filter.model.lora import merge_lora
-from xdg_filter.model.xdg import MATCH_CLASS, XDGClassifier, autocast_dtype
+from xdg_filter.model.precision import resolve_dtype
+from xdg_filter.model.xdg import MATCH_CLASS, XDGClassifier
 
 
 class PairOutcome(NamedTuple):
@@ -61,23 +70,29 @@ class PairEngine:
 
         ``batch_size``: pairs per forward (both orders run together), by default from free
         memory; ``cache_mem``: prefix-cache budget in bytes, by default ``default_cache_mem``;
-        ``dtype``: autocast dtype as for ``predict`` (default: the model's); ``compile``: run
-        the per-pair blocks through ``torch.compile``.
+        ``dtype``: 'auto', 'fp32', 'bf16', 'fp16' or a torch dtype (``resolve_dtype``; default:
+        the model's ``inference_dtype``); ``compile``: run the per-pair blocks through
+        ``torch.compile``.
         """
         if batch_size is not None and batch_size < 1:
             raise ValueError(f"batch size must be at least 1, not {batch_size}")
         self.device = model.mean.device
-        self.amp = autocast_dtype(self.device, model.inference_dtype if dtype is None else dtype)
+        self.dtype = resolve_dtype(self.device, model.inference_dtype if dtype is None else dtype)
         self.model = copy.deepcopy(model) if copy_model else model
-        merge_lora(self.model)
+        merge_lora(self.model)  # in fp32, before any cast
         self.model.eval().requires_grad_(False)
         self.da3 = self.model.da3
+        self.amp = None if self.dtype == torch.float32 else self.dtype  # the autocast dtype
+        if self.amp is not None:
+            for module in self.da3.modules():
+                if isinstance(module, (nn.Linear, nn.Conv2d)):
+                    module.to(self.amp)
         config = self.da3.config
         self.first_pair_block = config.alt_start + 1
         self.last_block = max(config.out_layers)
         if not all(self.da3.is_global(i) for i in config.out_layers):
             raise ValueError("the engine reads camera tokens at global blocks only")
-        if self.device.type == "cuda" and self.amp is not None:
+        if self.device.type == "cuda" and self.dtype != torch.float32:
             # TF32 for what autocast leaves in fp32, as the reference runs; an explicit fp32
             # request keeps full fp32 matmuls.
             torch.set_float32_matmul_precision("high")
@@ -150,12 +165,14 @@ class PairEngine:
         return torch.autocast(self.device.type, dtype=self.amp, enabled=self.amp is not None)
 
     def _upload(self, pixels: list[np.ndarray]) -> Tensor:
-        """(R, R, 3) uint8 images -> (M, 3, R, R) uint8 on the device; pinned host memory makes
-        the copy asynchronous on CUDA."""
+        """(R, R, 3) uint8 images -> (M, 3, R, R) uint8 on the device."""
+        return self._host_batch(pixels).to(self.device, non_blocking=True).permute(0, 3, 1, 2)
+
+    def _host_batch(self, pixels: list[np.ndarray]) -> Tensor:
+        """The images stacked on the host, in pinned memory for a CUDA device (which makes the
+        copy asynchronous)."""
         host = torch.from_numpy(np.stack(pixels))
-        if self.device.type == "cuda":
-            host = host.pin_memory()
-        return host.to(self.device, non_blocking=True).permute(0, 3, 1, 2)
+        return host.pin_memory() if self.device.type == "cuda" else host
 
     def role_tokens(self, images: Tensor) -> Tensor:
         """images (M, 3, R, R) uint8 or [0, 1] -> (M, 2, N, C) fp32 tokens after block
@@ -183,8 +200,9 @@ class PairEngine:
 
     def _uncompiled_pair_probabilities(self, tokens: Tensor, index_a, index_b) -> Tensor:
         """(P,) p(match) of the pairs (index_a[i], index_b[i]) of ``tokens``."""
-        stages = self.camera_tokens(tokens, index_a, index_b)
-        logits = self.model.classifier(self.model.fuse(stages))
+        stages = [stage.float() for stage in self.camera_tokens(tokens, index_a, index_b)]
+        with torch.autocast(self.device.type, enabled=False):  # the head in fp32 always
+            logits = self.model.classifier(self.model.fuse(stages))
         return logits.float().softmax(dim=-1)[:, MATCH_CLASS]
 
     def _last_camera_tokens(self, state: BlockState) -> Tensor:

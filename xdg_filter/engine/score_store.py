@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from xdg_filter.defaults import score_store_path
 from xdg_filter.errors import ImageError
 from xdg_filter.faults import fault_point
 
@@ -37,10 +38,8 @@ CREATE INDEX IF NOT EXISTS scores_by_image2 ON scores (image2);
 """
 
 
-def store_path_for(database: str | Path) -> Path:
-    """The default store file, beside the database: ``database.db.xdg-scores.sqlite``."""
-    database = Path(database)
-    return database.with_name(database.name + ".xdg-scores.sqlite")
+# The default store file, beside the database: ``database.db.xdg-scores.sqlite``.
+store_path_for = score_store_path
 
 
 def file_fingerprint(path: str | Path) -> str:

@@ -75,14 +75,14 @@ def report_dir_problem(
     non-empty folder that is not an earlier report. Call it before any work.
     """
     from xdg_filter.colmap.sqlite_files import side_files
-    from xdg_filter.outputs import default_score_store
+    from xdg_filter.defaults import score_store_path
 
     out = Path(out_dir).resolve()
     database = Path(database)
     guarded = [
         *side_files(database),
         undo_log_path(database),
-        default_score_store(database),
+        score_store_path(database),
         *map(Path, protected),
     ]
     for path in guarded:

@@ -81,6 +81,10 @@ class ShardScorer:
         self.name = scorer.name
         self.note = f"shard {shard.index + 1}/{shard.count}; {getattr(scorer, 'note', '')}"
 
+    @property
+    def details(self) -> dict:
+        return getattr(self.scorer, "details", {})
+
     def score(self, inputs: ScoringInputs) -> PairScores:
         mine = shard_of(
             inputs.candidates, list(inputs.image_names), *dataclasses.astuple(self.shard)
