@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import pycolmap
 
+from xdg_filter.demo.objects import ObjectSceneOptions, make_object_scene
 from xdg_filter.demo.scene import COPY_NAMES, Scene, SceneOptions, make_scene
 
 # A keypoint pair is one 3D point when the ray-cast points are closer than this (world
@@ -72,9 +73,15 @@ class DemoScene:
     image_path: Path
     images: dict[str, ImageTruth]  # by image name
     pairs: list[PairTruth]  # every verified pair (num_inliers > 0), by pair_id
-    copy_translation: np.ndarray  # copy B = copy A moved by this (world units)
-    options: SceneOptions
+    copy_translation: np.ndarray  # copy B = copy_rotation @ copy A + this (world units)
+    options: SceneOptions | ObjectSceneOptions
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    copy_rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+
+    def twin_place(self, points: np.ndarray, copy: str) -> np.ndarray:
+        """Where points (N, 3) of ``copy`` ('A' or 'B') sit on the other copy."""
+        R, t = self.copy_rotation, self.copy_translation
+        return points @ R.T + t if copy == "A" else (points - t) @ R
 
     @property
     def doppelganger_pairs(self) -> list[PairTruth]:
@@ -185,8 +192,13 @@ def label_pairs(scene: Scene, database_path: Path) -> tuple[dict[str, ImageTruth
     return images, pairs
 
 
-def build_demo(folder: str | Path, options: SceneOptions | None = None) -> DemoScene:
+def build_demo(
+    folder: str | Path, options: SceneOptions | ObjectSceneOptions | None = None
+) -> DemoScene:
     """Render, extract, match and label the demo scene in ``folder`` (created; must be empty).
+
+    ``options``: the street (:class:`SceneOptions`, the default) or a tabletop scene
+    (:class:`~xdg_filter.demo.objects.ObjectSceneOptions`).
 
     ``folder/images`` holds the PNGs and ``folder/database.db`` the COLMAP database.
     """
@@ -197,7 +209,10 @@ def build_demo(folder: str | Path, options: SceneOptions | None = None) -> DemoS
     folder.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    scene = make_scene(options)
+    if isinstance(options, ObjectSceneOptions):
+        scene = make_object_scene(options)
+    else:
+        scene = make_scene(options)
     render_images(scene, image_path)
     timings["render"] = time.perf_counter() - start
     with quiet_colmap():
@@ -205,8 +220,9 @@ def build_demo(folder: str | Path, options: SceneOptions | None = None) -> DemoS
     start = time.perf_counter()
     images, pairs = label_pairs(scene, database_path)
     timings["label"] = time.perf_counter() - start
+    rotation, translation = scene.copy_transform
     return DemoScene(
-        database_path, image_path, images, pairs, scene.copy_translation, scene.options, timings
+        database_path, image_path, images, pairs, translation, scene.options, timings, rotation
     )
 
 

@@ -127,18 +127,17 @@ def fold_model(
     errors = np.linalg.norm(aligned - true, axis=1)
 
     # Twin test: align on the copy with more images, then ask where the other copy's images
-    # landed. Copy B = copy A + copy_translation, so the twin place of a B image is - it.
+    # landed: nearer its own place or the place of its twin on the other copy?
     per_copy = {c: [n for n in names if copies[n] == c] for c in ("A", "B")}
     major = max(per_copy, key=lambda c: len(per_copy[c]))
     minor = "B" if major == "A" else "A"
     num_at_twin = 0
     if len(per_copy[major]) >= 2 and per_copy[minor]:
         aligned, true = _aligned_errors(names, poses, demo, per_copy[major])
-        shift = -demo.copy_translation if minor == "B" else demo.copy_translation
         for i, name in enumerate(names):
             if copies[name] == minor:
                 own = np.linalg.norm(aligned[i] - true[i])
-                twin = np.linalg.norm(aligned[i] - (true[i] + shift))
+                twin = np.linalg.norm(aligned[i] - demo.twin_place(true[i][None], minor)[0])
                 num_at_twin += int(twin < own)
     counts = {c: sum(1 for n in names if copies[n] == c) for c in set(copies.values())}
     return ModelFold(
@@ -158,13 +157,16 @@ def fold_report(
 ) -> FoldReport:
     """Compare mapping output (``incremental_mapping``'s dict, or a list) with the truth.
 
-    ``tolerance`` is a fraction of the distance between the two copies.
+    ``tolerance`` is a fraction of the distance between the two copies: the median distance
+    from a camera centre to its twin place (the street: the copy offset).
     """
     if isinstance(reconstructions, Mapping):
         items = sorted(reconstructions.items())
     else:
         items = list(enumerate(reconstructions))
-    units = tolerance * float(np.linalg.norm(ground_truth.copy_translation))
+    centers = np.stack([image.center for image in ground_truth.images.values()])
+    shift = np.linalg.norm(ground_truth.twin_place(centers, "A") - centers, axis=1)
+    units = tolerance * float(np.median(shift))
     models = [
         fold_model(i, rec, ground_truth, units) for i, rec in items if rec.num_reg_images() > 0
     ]

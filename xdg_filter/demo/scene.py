@@ -89,11 +89,20 @@ class Scene:
     quads: list[Quad]
     textures: list[np.ndarray]  # float32 in [0, 1]
     cameras: list[Camera] = field(default_factory=list)
+    # (R, t) with copy B = R @ copy A + t; None: the street's shift by ``copy_offset`` along x.
+    twin: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def copy_translation(self) -> np.ndarray:
-        """Copy B = copy A moved by this vector (world units)."""
-        return np.array([self.options.copy_offset, 0.0, 0.0])
+        """The ``t`` of :attr:`copy_transform` (the street: copy B = copy A moved by it)."""
+        return self.copy_transform[1]
+
+    @property
+    def copy_transform(self) -> tuple[np.ndarray, np.ndarray]:
+        """(R, t) with copy B = R @ copy A + t (world units)."""
+        if self.twin is not None:
+            return self.twin
+        return np.eye(3), np.array([self.options.copy_offset, 0.0, 0.0])
 
     def cast(self, camera: Camera, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World point and quad index seen through image points ``xy`` (N, 2).

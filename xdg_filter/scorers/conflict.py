@@ -1,0 +1,403 @@
+"""The conflict scorer: map once, then look for groups of images that contradict each other.
+
+After Heinly, Dunn & Frahm, *Correcting for Duplicate Scene Structure in Sparse 3D
+Reconstruction* (ECCV 2014), §3-4. A folded model registers the images of one copy (group B)
+on top of the images of the other (group A): both see the duplicated structure, which the
+mapper fused, but each group also sees *unique* context (the table round the object, the wall
+round a building) that the other group never observes. Projected into the other group's images,
+A's unique points land where those images have features and unique points of their own: two
+different surfaces claim the same place. A true model has no such place: where two groups of
+its images overlap, they observe the same points.
+
+What it reads: the candidates' verified inliers, and one pycolmap incremental mapping of a
+*copy* of the database (the user's file is never opened for writing). Then, per model:
+
+1. **Camera graph** over the candidate pairs of registered images, each edge weighted by the
+   3D points the pair's inliers share in the model, a point seen by ``n`` images counting
+   ``1 / (n - 1)``: long tracks (the duplicated structure, seen by both copies) weigh little,
+   the short tracks of the unique context much (Heinly §4.1 weighs by unique points too).
+2. **Candidate splits** (Heinly §4.2): the maximum spanning tree of that graph; removing one
+   tree edge splits the images in two groups. Only the ``max_splits`` weakest tree edges are
+   tried (the fold joins the two groups by few unique points).
+3. **Conflict of a split** (Heinly §4.3): a point is *unique to A* when only images of group A
+   observe it. For every candidate pair (i in A, j in B), i's unique-to-A points are projected
+   into j (in front of it, inside it); the share that lands in a grid cell (``cell`` of the
+   image's longer side) where j observes a unique-to-B point is the pair's conflict (mean of
+   both directions, each needing ``min_projected`` points). The split's conflict is the mean
+   over its pairs.
+4. **Recursion**: the split with the largest conflict is taken when it reaches
+   ``min_conflict``; each side is then searched again on its own, up to ``max_depth`` levels.
+5. **p(match)**: a candidate pair across a taken split gets ``p = 1 - u``, ``u`` the share of
+   its inliers that the folded model fused into one 3D point (a pair the fold used). A pair
+   across the split that the model did not use (a true pair at the seam of the fold, whose
+   matches the fold could not explain) keeps a high p: it is what lets the re-mapping join the
+   two groups correctly. Every other pair gets p = 1, and so does every pair the scorer cannot
+   judge (an image not registered, or in another model): the scorer keeps what it cannot
+   judge, and ``details`` counts those pairs.
+
+No dense image x image array: edges, tree and conflicts live on the candidate pairs.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from xdg_filter.colmap.database import ColmapDatabase
+from xdg_filter.scorers.base import PairScores, ScoringInputs
+
+# A projected point deeper than this times the mean depth of what the image observes in that
+# cell is hidden behind it (the far side of an object), not missing from the image.
+OCCLUSION_MARGIN = 1.1
+
+
+@dataclass
+class ModelView:
+    """One reconstruction reduced to arrays; image rows are 0..N-1 of ``image_ids``."""
+
+    image_ids: np.ndarray  # (N,) COLMAP image ids
+    cam_from_world: np.ndarray  # (N, 3, 4)
+    cameras: list  # pycolmap.Camera per row (img_from_cam)
+    sizes: np.ndarray  # (N, 2) width, height
+    obs_image: np.ndarray  # (O,) image row of every observation
+    obs_point: np.ndarray  # (O,) dense point index
+    obs_xy: np.ndarray  # (O, 2)
+    xyz: np.ndarray  # (P, 3)
+    keypoint_point: dict  # image row -> (num_keypoints,) dense point index or -1
+
+    @classmethod
+    def from_reconstruction(cls, rec) -> ModelView:
+        image_ids = np.array(sorted(rec.reg_image_ids()), dtype=np.int64)
+        row = {int(i): k for k, i in enumerate(image_ids.tolist())}
+        point_ids = np.array(sorted(rec.points3D), dtype=np.int64)
+        dense = {int(p): k for k, p in enumerate(point_ids.tolist())}
+        xyz = np.array([rec.points3D[int(p)].xyz for p in point_ids]).reshape(-1, 3)
+        obs_image, obs_point, obs_xy, keypoint_point = [], [], [], {}
+        cams, poses, sizes = [], [], []
+        for image_id in image_ids.tolist():
+            image = rec.images[image_id]
+            camera = rec.cameras[image.camera_id]
+            cams.append(camera)
+            sizes.append((camera.width, camera.height))
+            poses.append(image.cam_from_world().matrix())
+            idx = np.asarray(image.get_observation_point2D_idxs(), dtype=np.int64)
+            kp = np.full(len(image.points2D), -1, dtype=np.int64)
+            points2D = [image.points2D[int(k)] for k in idx]
+            ids = [dense[q.point3D_id] for q in points2D]
+            kp[idx] = ids
+            keypoint_point[row[image_id]] = kp
+            obs_image.append(np.full(len(idx), row[image_id], dtype=np.int64))
+            obs_point.append(np.asarray(ids, dtype=np.int64))
+            obs_xy.append(np.array([q.xy for q in points2D], dtype=np.float64).reshape(-1, 2))
+        return cls(
+            image_ids=image_ids,
+            cam_from_world=np.stack(poses),
+            cameras=cams,
+            sizes=np.array(sizes, dtype=np.float64),
+            obs_image=np.concatenate(obs_image),
+            obs_point=np.concatenate(obs_point),
+            obs_xy=np.concatenate(obs_xy).reshape(-1, 2),
+            xyz=xyz,
+            keypoint_point=keypoint_point,
+        )
+
+    @property
+    def num_images(self) -> int:
+        return int(self.image_ids.size)
+
+    def project(self, row: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel positions and depths of ``points`` in image ``row``; NaN behind or outside."""
+        if len(points) == 0:
+            return np.zeros((0, 2)), np.zeros(0)
+        pose = self.cam_from_world[row]
+        cam = points @ pose[:, :3].T + pose[:, 3]
+        out = np.full((len(points), 2), np.nan)
+        front = cam[:, 2] > 1e-6
+        if front.any():
+            xy = np.asarray(self.cameras[row].img_from_cam(cam[front]), dtype=np.float64)
+            w, h = self.sizes[row]
+            inside = (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
+            keep = np.flatnonzero(front)[inside]
+            out[keep] = xy[inside]
+        depth = np.where(np.isfinite(out[:, 0]), cam[:, 2], np.nan)
+        return out, depth
+
+
+@dataclass(frozen=True)
+class Split:
+    group: np.ndarray  # image rows of side A (the rest of the searched rows is side B)
+    other: np.ndarray
+    conflict: float
+    num_pairs: int
+
+
+def maximum_spanning_tree(num_nodes: int, edges: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Kruskal: indices of the edges of a maximum spanning forest (union-find, no N x N)."""
+    parent = np.arange(num_nodes)
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    chosen = []
+    for e in np.argsort(-weights, kind="stable"):
+        a, b = find(int(edges[e, 0])), find(int(edges[e, 1]))
+        if a != b:
+            parent[a] = b
+            chosen.append(int(e))
+    return np.array(chosen, dtype=np.int64)
+
+
+def tree_side(num_nodes: int, tree_edges: np.ndarray, cut: int) -> np.ndarray:
+    """Boolean mask of the nodes on the side of tree edge ``cut``'s first node."""
+    neighbours: list[list[int]] = [[] for _ in range(num_nodes)]
+    for k, (a, b) in enumerate(tree_edges.tolist()):
+        if k != cut:
+            neighbours[a].append(b)
+            neighbours[b].append(a)
+    side = np.zeros(num_nodes, dtype=bool)
+    stack = [int(tree_edges[cut, 0])]
+    side[stack[0]] = True
+    while stack:
+        for n in neighbours[stack.pop()]:
+            if not side[n]:
+                side[n] = True
+                stack.append(n)
+    return side
+
+
+class ConflictScorer:
+    """p(match) from conflicting observations between groups of a first reconstruction.
+
+    Settings (see the module docstring): ``min_conflict`` (0.3), ``cell`` (0.05),
+    ``min_projected`` (20), ``max_splits`` (64), ``max_depth`` (4).
+    """
+
+    name = "conflict"
+    per_pair = False  # judges pairs from one reconstruction of the whole database
+
+    def __init__(
+        self,
+        *,
+        min_conflict: float = 0.3,
+        cell: float = 0.05,
+        min_projected: int = 20,
+        max_splits: int = 64,
+        max_depth: int = 4,
+        num_threads: int = -1,
+    ):
+        if not 0.0 < min_conflict < 1.0:
+            raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
+        if not 0.0 < cell <= 1.0:
+            raise ValueError(f"cell must be in (0, 1], got {cell}")
+        self.min_conflict = min_conflict
+        self.cell = cell
+        self.min_projected = min_projected
+        self.max_splits = max_splits
+        self.max_depth = max_depth
+        self.num_threads = num_threads
+        self.note = (
+            f"conflicting observations in one first reconstruction (Heinly et al. 2014): "
+            f"splits with conflict >= {min_conflict:g} are cut; pairs it cannot judge kept"
+        )
+        self.details: dict = {}
+
+    # -- the protocol -------------------------------------------------------------------------
+
+    def score(self, inputs: ScoringInputs) -> PairScores:
+        if not inputs.candidates:
+            return PairScores(p_match={})
+        start = time.perf_counter()
+        with ColmapDatabase.open(inputs.database, writable=False) as db:
+            inliers = {
+                row.pair_id: row.inlier_matches
+                for row in db.iter_two_view_geometries([c.pair_id for c in inputs.candidates])
+            }
+        models, mapping_seconds = first_reconstruction(
+            inputs.database, inputs.images, len(inputs.image_names) or None, self.num_threads
+        )
+        pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
+        p, details = self.score_models(models, pairs, inliers)
+        details["mapping_seconds"] = round(mapping_seconds, 3)
+        details["seconds"] = round(time.perf_counter() - start, 3)
+        self.details = details
+        return PairScores(p_match=p)
+
+    # -- the method -----------------------------------------------------------------------------
+
+    def score_models(self, models, pairs, inliers) -> tuple[dict[int, float], dict]:
+        """p(match) for ``pairs`` [(pair_id, image_id1, image_id2)] given pycolmap models."""
+        p = {pid: 1.0 for pid, _, _ in pairs}
+        judged, splits_taken = 0, []
+        for rec in models:
+            view = ModelView.from_reconstruction(rec)
+            row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
+            inside = [(pid, row[a], row[b]) for pid, a, b in pairs if a in row and b in row]
+            if not inside:
+                continue
+            judged += len(inside)
+            pair_ids = np.array([x[0] for x in inside], dtype=np.int64)
+            edges = np.array([(x[1], x[2]) for x in inside], dtype=np.int64).reshape(-1, 2)
+            used, weight = self.pair_usage(view, edges, [inliers.get(int(q)) for q in pair_ids])
+            for split in self.find_splits(view, edges, weight, np.arange(view.num_images), 0):
+                side = np.zeros(view.num_images, dtype=np.int8)
+                side[split.group], side[split.other] = 1, 2
+                across = side[edges[:, 0]] * side[edges[:, 1]] == 2
+                for k in np.flatnonzero(across):
+                    p[int(pair_ids[k])] = min(p[int(pair_ids[k])], float(1.0 - used[k]))
+                splits_taken.append(
+                    {
+                        "images": [len(split.group), len(split.other)],
+                        "conflict": round(split.conflict, 3),
+                        "pairs_across": int(across.sum()),
+                    }
+                )
+        details = {
+            "models": len(models),
+            "pairs_judged": judged,
+            "pairs_not_judged_kept": len(pairs) - judged,
+            "splits": splits_taken,
+        }
+        return p, details
+
+    def pair_usage(self, view: ModelView, edges: np.ndarray, matches: list):
+        """Per pair: share of inliers fused into one 3D point, and the 1/(n-1) edge weight."""
+        track_length = np.bincount(view.obs_point, minlength=len(view.xyz)).astype(np.float64)
+        used = np.zeros(len(edges))
+        weight = np.zeros(len(edges))
+        for k, ((a, b), m) in enumerate(zip(edges.tolist(), matches, strict=True)):
+            if m is None or len(m) == 0:
+                continue
+            pa = view.keypoint_point[a][np.minimum(m[:, 0], len(view.keypoint_point[a]) - 1)]
+            pb = view.keypoint_point[b][np.minimum(m[:, 1], len(view.keypoint_point[b]) - 1)]
+            same = (pa >= 0) & (pa == pb)
+            used[k] = same.mean()
+            weight[k] = (1.0 / np.maximum(track_length[pa[same]] - 1, 1)).sum()
+        return used, weight
+
+    def find_splits(self, view, edges, weight, rows: np.ndarray, depth: int) -> list[Split]:
+        """The taken splits among image ``rows`` (recursive, see step 4)."""
+        if depth >= self.max_depth or len(rows) < 4:
+            return []
+        local = np.full(view.num_images, -1, dtype=np.int64)
+        local[rows] = np.arange(len(rows))
+        keep = (local[edges[:, 0]] >= 0) & (local[edges[:, 1]] >= 0) & (weight > 0)
+        sub_edges, sub_weight = local[edges[keep]], weight[keep]
+        tree = maximum_spanning_tree(len(rows), sub_edges, sub_weight)
+        if len(tree) == 0:
+            return []
+        tree_edges = sub_edges[tree]
+        # The weakest tree edges first; both sides must hold at least two images.
+        order = np.argsort(sub_weight[tree], kind="stable")[: self.max_splits]
+        best: Split | None = None
+        for cut in order.tolist():
+            side = tree_side(len(rows), tree_edges, cut)
+            if side.sum() < 2 or (~side).sum() < 2:
+                continue
+            conflict, count = self.split_conflict(view, edges, rows[side], rows[~side])
+            if count and (best is None or conflict > best.conflict):
+                best = Split(rows[side], rows[~side], conflict, count)
+        if best is None or best.conflict < self.min_conflict:
+            return []
+        return [
+            best,
+            *self.find_splits(view, edges, weight, best.group, depth + 1),
+            *self.find_splits(view, edges, weight, best.other, depth + 1),
+        ]
+
+    def split_conflict(self, view: ModelView, edges, group, other) -> tuple[float, int]:
+        """Mean conflict over the candidate pairs across (group, other); and their number."""
+        side = np.zeros(view.num_images, dtype=np.int8)
+        side[group], side[other] = 1, 2
+        seen = side[view.obs_image]
+        active = seen > 0
+        count_a = np.bincount(view.obs_point[active & (seen == 1)], minlength=len(view.xyz))
+        count_b = np.bincount(view.obs_point[active & (seen == 2)], minlength=len(view.xyz))
+        unique = np.where(count_b == 0, 1, np.where(count_a == 0, 2, 0))  # 0: shared or unseen
+        obs_unique = unique[view.obs_point] == seen  # an observation of its own side's unique
+        across = np.flatnonzero(side[edges[:, 0]] * side[edges[:, 1]] == 2)
+        values = []
+        for k in across.tolist():
+            i, j = edges[k]
+            if side[i] == 2:
+                i, j = j, i
+            c = [
+                c
+                for c in (
+                    self.direction(view, i, j, obs_unique),
+                    self.direction(view, j, i, obs_unique),
+                )
+                if c is not None
+            ]
+            if c:
+                values.append(float(np.mean(c)))
+        return (float(np.mean(values)) if values else 0.0), len(values)
+
+    def direction(self, view: ModelView, i: int, j: int, obs_unique: np.ndarray) -> float | None:
+        """Share of i's points visible in j that are unique to i's side and land where j
+        observes points unique to its own side.
+
+        *Visible*: projected inside j, into a grid cell where j observes points, and not
+        behind them (depth at most ``OCCLUSION_MARGIN`` times their mean depth): a point on
+        the far side of an object is hidden, not missing. Points j observes too count as
+        agreement, so the share is over all of i's visible points.
+        """
+        mine = view.obs_image == i
+        points = view.xyz[view.obs_point[mine]]
+        xy, depth = view.project(j, points)
+        inside = np.isfinite(xy[:, 0])
+        size = self.cell * float(view.sizes[j].max())
+        cells_w = int(view.sizes[j, 0] // size) + 1
+        num_cells = (int(view.sizes[j, 1] // size) + 1) * cells_w
+        theirs = view.obs_image == j
+        their_cells = cell_index(view.obs_xy[theirs], size, cells_w)
+        _, their_depth = view.project(j, view.xyz[view.obs_point[theirs]])
+        count = np.bincount(their_cells, minlength=num_cells)
+        mean_depth = np.bincount(
+            their_cells, weights=np.nan_to_num(their_depth), minlength=num_cells
+        ) / np.maximum(count, 1)
+        occupied = np.zeros(num_cells, dtype=bool)
+        occupied[their_cells[obs_unique[theirs]]] = True
+        cells = cell_index(xy[inside], size, cells_w)
+        visible = (count[cells] > 0) & (depth[inside] <= OCCLUSION_MARGIN * mean_depth[cells])
+        if visible.sum() < self.min_projected:
+            return None
+        unique = obs_unique[mine][inside]
+        landed = visible & unique & occupied[cells]
+        return float(landed.sum() / visible.sum())
+
+
+def cell_index(xy: np.ndarray, size: float, cells_w: int) -> np.ndarray:
+    return (xy[:, 1] // size).astype(np.int64) * cells_w + (xy[:, 0] // size).astype(np.int64)
+
+
+def first_reconstruction(database: Path, images: Path | None, images_total, num_threads):
+    """pycolmap incremental mapping of a copy of ``database``: (models, seconds).
+
+    The copy is made with SQLite's backup API and our connection is closed before pycolmap
+    opens the copy (notes §1.6); the user's file is only read.
+    """
+    import pycolmap
+
+    from xdg_filter.colmap.mapping import copy_database, run_mapping
+
+    with tempfile.TemporaryDirectory(prefix="xdg-conflict-") as scratch:
+        copy = Path(scratch) / "database.db"
+        copy_database(Path(database), copy)
+        result = run_mapping(
+            copy,
+            images,
+            Path(scratch) / "sparse",
+            images_total=images_total or 0,
+            num_threads=num_threads,
+            seed=0,
+            progress=False,
+        )
+        models = [pycolmap.Reconstruction(str(m.path)) for m in result.models]
+    return models, result.seconds
