@@ -1,4 +1,4 @@
-"""Evaluate the geometric scorer on folders of real photos: unfiltered vs. filtered mapping.
+"""Evaluate the weight-free scorers on folders of real photos: unfiltered vs. filtered mapping.
 
     python examples/evaluate_real_scenes.py ../shared/data/street ../shared/data/fountain_p11
     python examples/evaluate_real_scenes.py SCENE --extract-only     # only fill the cache
@@ -7,9 +7,9 @@ For each scene folder (``SCENE/images/`` holds the photos; ``SCENE/gt_colmap_tex
 a ground-truth COLMAP model): SIFT extraction and exhaustive matching with pycolmap on the CPU,
 cached under ``--cache`` (default ``~/.cache/xdg-filter/eval/<scene>/database.db``; the key is
 the scene name and the extraction settings). Then, on copies of the cached database, the
-incremental mapper runs without filtering and after ``xdg_filter.pipeline.run`` with the
-geometric scorer. Printed per scene and run: registered images, models, removed pairs and —
-with ground truth — pose AUC at 3/5/10/30 degrees (``xdg_filter.evaluate.poses``). Without
+incremental mapper runs without filtering and after ``xdg_filter.pipeline.run`` with each
+weight-free scorer (``--scorer``, default geometric and conflict). Printed per scene and run:
+registered images, models, removed pairs and — with ground truth — pose AUC at 3/5/10/30 degrees (``xdg_filter.evaluate.poses``). Without
 ground truth it prints the "misplaced" check for photos taken in sequence (file name order):
 photos whose nearest camera centre is more than two places away in that order, which is what
 a folded street looks like (its far half lies on top of its near half).
@@ -126,8 +126,14 @@ def summarise(label: str, output: Path, scene: Path, removed: int | None) -> dic
     return row
 
 
-def evaluate_scene(scene: Path, database: Path, workdir: Path, threshold: float | None) -> list:
-    from xdg_filter.scorers.geometric import GeometricScorer
+def evaluate_scene(
+    scene: Path,
+    database: Path,
+    workdir: Path,
+    threshold: float | None,
+    scorers: tuple[str, ...] = ("geometric",),
+) -> list:
+    from xdg_filter.scorers import ScorerOptions, make_scorer
 
     rows = []
     unfiltered_db = workdir / "unfiltered.db"
@@ -137,20 +143,20 @@ def evaluate_scene(scene: Path, database: Path, workdir: Path, threshold: float 
     run_mapping(unfiltered_db, None, out, images_total=total, num_threads=2, seed=0)
     rows.append(summarise("unfiltered", out, scene, None))
 
-    filtered_db = workdir / "filtered.db"
-    copy_database(database, filtered_db)
-    scorer = GeometricScorer()
-    options = FilterOptions(
-        database=filtered_db,
-        dry_run=False,
-        then_map=True,
-        output=workdir / "sparse-geometric",
-        num_threads=2,
-        seed=0,
-        **({} if threshold is None else {"threshold": threshold}),
-    )
-    report = run(options, scorer)
-    rows.append(summarise("geometric", options.map_output, scene, len(report.removed)))
+    for name in scorers:
+        filtered_db = workdir / f"filtered-{name}.db"
+        copy_database(database, filtered_db)
+        options = FilterOptions(
+            database=filtered_db,
+            dry_run=False,
+            then_map=True,
+            output=workdir / f"sparse-{name}",
+            num_threads=2,
+            seed=0,
+            **({} if threshold is None else {"threshold": threshold}),
+        )
+        report = run(options, make_scorer(name, ScorerOptions()))
+        rows.append(summarise(name, options.map_output, scene, len(report.removed)))
     return rows
 
 
@@ -171,6 +177,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-features", type=int, default=8192)
     parser.add_argument("--threshold", type=float, default=None, help="default: the pipeline's")
     parser.add_argument("--extract-only", action="store_true")
+    parser.add_argument(
+        "--scorer",
+        action="append",
+        dest="scorers",
+        help="scorer to compare (repeatable; default: geometric and conflict)",
+    )
     args = parser.parse_args(argv)
     pycolmap.logging.minloglevel = 2
     for scene in args.scenes:
@@ -183,7 +195,14 @@ def main(argv: list[str] | None = None) -> int:
             continue
         workdir = Path(tempfile.mkdtemp(prefix=f"xdg-eval-{scene.name}-"))
         try:
-            print_table(scene.name, evaluate_scene(scene, database, workdir, args.threshold))
+            rows = evaluate_scene(
+                scene,
+                database,
+                workdir,
+                args.threshold,
+                tuple(args.scorers or ("geometric", "conflict")),
+            )
+            print_table(scene.name, rows)
         finally:
             shutil.rmtree(workdir, ignore_errors=True)
     return 0

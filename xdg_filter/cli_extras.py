@@ -22,13 +22,21 @@ from xdg_filter.errors import XdgFilterError
     "--seed", type=int, default=0, show_default=True, help="Scene seed (textures, camera jitter)."
 )
 @click.option(
+    "--scene",
+    "scene_name",
+    type=click.Choice(("street", "turntable", "duplicates", "symmetric")),
+    default="street",
+    show_default=True,
+    help="street: two identical buildings; turntable, duplicates, symmetric: tabletop objects.",
+)
+@click.option(
     "--known-answer",
     is_flag=True,
     help="Filter with the renderer's ground truth instead of the geometric scorer.",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the filter report as JSON on stdout.")
 @click.option("--quiet", "-q", is_flag=True, help="Only the verdict.")
-def demo_command(folder, seed, known_answer, as_json, quiet) -> None:
+def demo_command(folder, seed, scene_name, known_answer, as_json, quiet) -> None:
     """Render a scene with two identical buildings, match it, filter it, map before and after.
 
     Plain mapping folds the scene (images of one building registered at the other's place);
@@ -45,7 +53,12 @@ def demo_command(folder, seed, known_answer, as_json, quiet) -> None:
         where = folder or Path(scratch) / "demo"
         try:
             result = run_demo(
-                where, seed=seed, known_answer=known_answer, progress=say, show_progress=not quiet
+                where,
+                seed=seed,
+                scene_name=scene_name,
+                known_answer=known_answer,
+                progress=say,
+                show_progress=not quiet,
             )
         except XdgFilterError as err:
             fail(err)

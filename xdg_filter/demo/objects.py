@@ -46,7 +46,7 @@ class ObjectSceneOptions:
     width: int = 400
     height: int = 300
     focal_length: float = 420.0
-    num_images: int = 32
+    num_images: int | None = None  # None: 32, or 40 for the duplicates (round two boxes)
     supersampling: int = 2
     box_size: tuple[float, float, float] = (2.0, 1.4, 1.6)  # x, y, z extent
     ring_radius: float = 4.6  # turntable / symmetric: camera distance from the box axis
@@ -146,17 +146,18 @@ def make_object_scene(options: ObjectSceneOptions | None = None) -> Scene:
         ]
     )
     # Evenly round, with a little jitter in angle and height so no two views coincide.
-    angles = np.linspace(0, 2 * np.pi, opt.num_images, endpoint=False)
-    angles += rng.uniform(-0.25, 0.25, opt.num_images) * (2 * np.pi / opt.num_images)
-    heights = opt.camera_height + 0.25 * rng.uniform(-1, 1, opt.num_images)
+    num_images = opt.num_images or (40 if opt.kind == "duplicates" else 32)
+    angles = np.linspace(0, 2 * np.pi, num_images, endpoint=False)
+    angles += rng.uniform(-0.25, 0.25, num_images) * (2 * np.pi / num_images)
+    heights = opt.camera_height + 0.25 * rng.uniform(-1, 1, num_images)
     for i, (angle, z) in enumerate(zip(angles, heights, strict=True)):
         if opt.kind == "duplicates":
             # An oval round both boxes, low at its ends (so the near box hides the far one)
             # and higher on its long sides, each camera turned towards the nearer box; the
             # long sides are far enough from the boxes that a view holds one box and the table.
             half = opt.duplicate_offset / 2
-            x = (half + 0.65 * opt.ring_radius) * np.cos(angle)
-            y = 0.75 * opt.ring_radius * np.sin(angle)
+            x = (half + 0.8 * opt.ring_radius) * np.cos(angle)
+            y = 0.9 * opt.ring_radius * np.sin(angle)
             z = z - 1.2 * (1 - abs(np.sin(angle)))
             target = np.array([half * np.tanh(3 * x / half), 0.0, 0.5 * sz])
         else:

@@ -9,6 +9,7 @@ import pycolmap
 
 from xdg_filter.demo.build import DemoScene, build_demo, write_known_scores
 from xdg_filter.demo.fold import FoldReport, fold_report
+from xdg_filter.demo.objects import OBJECT_KINDS, ObjectSceneOptions
 from xdg_filter.demo.scene import SceneOptions
 from xdg_filter.pipeline import FilterOptions, run
 from xdg_filter.report import Report
@@ -38,17 +39,27 @@ def run_demo(
     scorer: Scorer | None = None,
     *,
     seed: int = 0,
+    scene_name: str = "street",
     known_answer: bool = False,
     progress=lambda message: None,
     show_progress: bool = True,
 ) -> DemoResult:
     """Build the scene in ``folder``, filter it with ``scorer``, map before and after.
 
-    ``scorer`` defaults to the weight-free geometric scorer, which needs only the database;
-    ``known_answer=True`` applies the renderer's ground truth through a score file instead.
+    ``scene_name``: ``street`` (the default) or one of the tabletop kinds of
+    :mod:`xdg_filter.demo.objects`. ``scorer`` defaults to the weight-free geometric scorer,
+    which needs only the database; ``known_answer=True`` applies the renderer's ground truth
+    through a score file instead.
     """
-    progress(f"rendering the demo scene and matching it with pycolmap SIFT in {folder}")
-    scene = build_demo(folder, SceneOptions(seed=seed))
+    if scene_name != "street" and scene_name not in OBJECT_KINDS:
+        raise ValueError(f"unknown scene {scene_name!r}; choose street or one of {OBJECT_KINDS}")
+    progress(f"rendering the {scene_name} scene and matching it with pycolmap SIFT in {folder}")
+    options = (
+        SceneOptions(seed=seed)
+        if scene_name == "street"
+        else ObjectSceneOptions(kind=scene_name, seed=seed)
+    )
+    scene = build_demo(folder, options)
     if known_answer:
         known = folder / "known_scores.tsv"
         write_known_scores(scene, known)
@@ -64,7 +75,7 @@ def run_demo(
         num_threads=2,
         seed=0,
         progress=show_progress,
-        run_info={"demo_seed": seed},
+        run_info={"demo_seed": seed, "demo_scene": scene_name},
     )
     report = run(options, scorer, progress=progress)
     return DemoResult(

@@ -10,7 +10,7 @@ from xdg_filter.errors import ScoresError
 from xdg_filter.scorers.base import PairScores, Scorer, ScoringInputs
 from xdg_filter.scorers.file import FileScorer
 
-SCORER_NAMES = ("auto", "xdg", "geometric", "file")
+SCORER_NAMES = ("auto", "xdg", "geometric", "conflict", "file")
 
 
 @dataclass
@@ -41,6 +41,10 @@ def make_scorer(name: str, options: ScorerOptions) -> Scorer:
         return FileScorer(options.scores)
     if options.scores:
         raise ScoresError(f"--scores files are only read by --scorer file (not {name})")
+    if name == "conflict":
+        from xdg_filter.scorers.conflict import ConflictScorer
+
+        return ConflictScorer()
     if name == "geometric" or (name == "auto" and not xdg_weights_found(options)):
         from xdg_filter.scorers.geometric import GeometricScorer
 

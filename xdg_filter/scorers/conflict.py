@@ -68,6 +68,7 @@ class ModelView:
     obs_xy: np.ndarray  # (O, 2)
     xyz: np.ndarray  # (P, 3)
     keypoint_point: dict  # image row -> (num_keypoints,) dense point index or -1
+    starts: np.ndarray  # (N + 1,): image row k observes obs[starts[k]:starts[k + 1]]
 
     @classmethod
     def from_reconstruction(cls, rec) -> ModelView:
@@ -103,11 +104,15 @@ class ModelView:
             obs_xy=np.concatenate(obs_xy).reshape(-1, 2),
             xyz=xyz,
             keypoint_point=keypoint_point,
+            starts=np.concatenate([[0], np.cumsum([len(o) for o in obs_point])]),
         )
 
     @property
     def num_images(self) -> int:
         return int(self.image_ids.size)
+
+    def observations(self, row: int) -> slice:
+        return slice(int(self.starts[row]), int(self.starts[row + 1]))
 
     def project(self, row: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel positions and depths of ``points`` in image ``row``; NaN behind or outside."""
@@ -237,6 +242,7 @@ class ConflictScorer:
         judged, splits_taken = 0, []
         for rec in models:
             view = ModelView.from_reconstruction(rec)
+            self._cache: dict = {}
             row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
             inside = [(pid, row[a], row[b]) for pid, a, b in pairs if a in row and b in row]
             if not inside:
@@ -340,37 +346,55 @@ class ConflictScorer:
         return (float(np.mean(values)) if values else 0.0), len(values)
 
     def direction(self, view: ModelView, i: int, j: int, obs_unique: np.ndarray) -> float | None:
-        """Share of i's points visible in j that are unique to i's side and land where j
-        observes points unique to its own side.
+        """Share of i's points visible in j that are unique to i's side and land in a cell
+        where j observes points unique to its own side (points j observes too count as
+        agreement, so the share is over all of i's visible points)."""
+        visible, cells = self._visible(view, i, j)
+        if len(visible) < self.min_projected:
+            return None
+        own, theirs = view.observations(i), view.observations(j)
+        occupied = np.zeros(self._grid(view, j)[1], dtype=bool)
+        occupied[self._own_cells(view, j)[obs_unique[theirs]]] = True
+        landed = obs_unique[own][visible] & occupied[cells]
+        return float(landed.sum() / len(visible))
 
-        *Visible*: projected inside j, into a grid cell where j observes points, and not
-        behind them (depth at most ``OCCLUSION_MARGIN`` times their mean depth): a point on
-        the far side of an object is hidden, not missing. Points j observes too count as
-        agreement, so the share is over all of i's visible points.
-        """
-        mine = view.obs_image == i
-        points = view.xyz[view.obs_point[mine]]
-        xy, depth = view.project(j, points)
-        inside = np.isfinite(xy[:, 0])
+    def _grid(self, view: ModelView, j: int) -> tuple[float, int, int]:
+        """(cell size in pixels, number of cells, cells per row) of image j."""
         size = self.cell * float(view.sizes[j].max())
         cells_w = int(view.sizes[j, 0] // size) + 1
-        num_cells = (int(view.sizes[j, 1] // size) + 1) * cells_w
-        theirs = view.obs_image == j
-        their_cells = cell_index(view.obs_xy[theirs], size, cells_w)
+        return size, (int(view.sizes[j, 1] // size) + 1) * cells_w, cells_w
+
+    def _own_cells(self, view: ModelView, j: int) -> np.ndarray:
+        key = ("own", j)
+        if key not in self._cache:
+            size, _, cells_w = self._grid(view, j)
+            self._cache[key] = cell_index(view.obs_xy[view.observations(j)], size, cells_w)
+        return self._cache[key]
+
+    def _visible(self, view: ModelView, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """i's observations whose points j could see (indices into i's slice), and their cells.
+
+        *Visible*: projected inside j, into a cell where j observes points, and not behind
+        them (depth at most ``OCCLUSION_MARGIN`` times their mean depth): a point on the far
+        side of an object is hidden, not missing. Independent of the split: computed once.
+        """
+        key = (i, j)
+        if key in self._cache:
+            return self._cache[key]
+        size, num_cells, cells_w = self._grid(view, j)
+        theirs = view.observations(j)
+        their_cells = self._own_cells(view, j)
         _, their_depth = view.project(j, view.xyz[view.obs_point[theirs]])
         count = np.bincount(their_cells, minlength=num_cells)
         mean_depth = np.bincount(
             their_cells, weights=np.nan_to_num(their_depth), minlength=num_cells
         ) / np.maximum(count, 1)
-        occupied = np.zeros(num_cells, dtype=bool)
-        occupied[their_cells[obs_unique[theirs]]] = True
+        xy, depth = view.project(j, view.xyz[view.obs_point[view.observations(i)]])
+        inside = np.flatnonzero(np.isfinite(xy[:, 0]))
         cells = cell_index(xy[inside], size, cells_w)
-        visible = (count[cells] > 0) & (depth[inside] <= OCCLUSION_MARGIN * mean_depth[cells])
-        if visible.sum() < self.min_projected:
-            return None
-        unique = obs_unique[mine][inside]
-        landed = visible & unique & occupied[cells]
-        return float(landed.sum() / visible.sum())
+        seen = (count[cells] > 0) & (depth[inside] <= OCCLUSION_MARGIN * mean_depth[cells])
+        self._cache[key] = (inside[seen], cells[seen])
+        return self._cache[key]
 
 
 def cell_index(xy: np.ndarray, size: float, cells_w: int) -> np.ndarray:
