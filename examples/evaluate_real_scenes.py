@@ -9,8 +9,8 @@ cached under ``--cache`` (default ``~/.cache/xdg-filter/eval/<scene>/database.db
 the scene name and the extraction settings). Then, on copies of the cached database, the
 incremental mapper runs without filtering and after ``xdg_filter.pipeline.run`` with each
 weight-free scorer (``--scorer``, default geometric and conflict). Printed per scene and run:
-registered images, models, removed pairs and — with ground truth — pose AUC at 3/5/10/30 degrees (``xdg_filter.evaluate.poses``). Without
-ground truth it prints the "misplaced" check for photos taken in sequence (file name order):
+registered images, models, removed pairs and — with ground truth — pose AUC at 3/5/10/30
+degrees (``xdg_filter.evaluate.poses``). Without ground truth it prints the "misplaced" check for photos taken in sequence (file name order):
 photos whose nearest camera centre is more than two places away in that order, which is what
 a folded street looks like (its far half lies on top of its near half).
 """
