@@ -3,16 +3,17 @@
     python examples/evaluate_real_scenes.py ../shared/data/street ../shared/data/fountain_p11
     python examples/evaluate_real_scenes.py SCENE --extract-only     # only fill the cache
 
-For each scene folder (``SCENE/images/`` holds the photos; ``SCENE/gt_colmap_text/``, if any,
-a ground-truth COLMAP model): SIFT extraction and exhaustive matching with pycolmap on the CPU,
+For each scene folder (``SCENE/images/`` holds the photos; ``SCENE/gt_colmap_text/``, if any, a
+ground-truth COLMAP model): SIFT extraction and exhaustive matching with pycolmap on the CPU,
 cached under ``--cache`` (default ``~/.cache/xdg-filter/eval/<scene>/database.db``; the key is
 the scene name and the extraction settings). Then, on copies of the cached database, the
 incremental mapper runs without filtering and after ``xdg_filter.pipeline.run`` with each
 weight-free scorer (``--scorer``, default geometric and conflict). Printed per scene and run:
 registered images, models, removed pairs and — with ground truth — pose AUC at 3/5/10/30
-degrees (``xdg_filter.evaluate.poses``). Without ground truth it prints the "misplaced" check for photos taken in sequence (file name order):
-photos whose nearest camera centre is more than two places away in that order, which is what
-a folded street looks like (its far half lies on top of its near half).
+degrees (``xdg_filter.evaluate.poses``). Without ground truth it prints the "misplaced" check
+for photos taken in sequence (file name order): photos whose nearest camera centre is more than
+two places away in that order, which is what a folded street looks like (its far half lies on
+top of its near half).
 """
 
 from __future__ import annotations
