@@ -50,9 +50,7 @@ import numpy as np
 from xdg_filter.colmap.database import ColmapDatabase
 from xdg_filter.scorers.base import PairScores, ScoringInputs
 
-# A projected point deeper than this times the mean depth of what the image observes in that
-# cell is hidden behind it (the far side of an object), not missing from the image.
-OCCLUSION_MARGIN = 1.1
+KEEP_THRESHOLD = 0.8  # the pipeline's default tau: a round sets aside what it would remove
 
 
 @dataclass
@@ -138,6 +136,7 @@ class Split:
     other: np.ndarray
     conflict: float
     num_pairs: int
+    pair_conflicts: dict  # edge index -> conflict of that pair under this split
 
 
 def maximum_spanning_tree(num_nodes: int, edges: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -157,6 +156,30 @@ def maximum_spanning_tree(num_nodes: int, edges: np.ndarray, weights: np.ndarray
             parent[a] = b
             chosen.append(int(e))
     return np.array(chosen, dtype=np.int64)
+
+
+def spectral_order(num_nodes: int, edges: np.ndarray, weights: np.ndarray, iterations: int = 300):
+    """Nodes sorted by the second eigenvector of the normalised weighted adjacency.
+
+    Power iteration on ``(I + D^-1/2 W D^-1/2) / 2`` with the top eigenvector (``sqrt(d)``)
+    projected out; only the edge list is touched (no N x N array). Sweeping a cut along this
+    order gives the balanced weak cuts (spectral bisection, Shi & Malik 2000) that a single
+    spanning-tree edge can miss when a group is held to the rest by several weak links.
+    """
+    degree = np.bincount(edges[:, 0], weights, num_nodes) + np.bincount(
+        edges[:, 1], weights, num_nodes
+    )
+    scale = 1.0 / np.sqrt(np.maximum(degree, 1e-12))
+    top = np.sqrt(degree) / max(np.linalg.norm(np.sqrt(degree)), 1e-12)
+    w = weights * scale[edges[:, 0]] * scale[edges[:, 1]]
+    vector = np.random.default_rng(0).standard_normal(num_nodes)
+    for _ in range(iterations):
+        vector -= top * (top @ vector)
+        product = np.bincount(edges[:, 0], w * vector[edges[:, 1]], num_nodes)
+        product += np.bincount(edges[:, 1], w * vector[edges[:, 0]], num_nodes)
+        vector = 0.5 * (vector + product)
+        vector /= max(np.linalg.norm(vector), 1e-12)
+    return np.argsort(vector * scale, kind="stable")
 
 
 def tree_side(num_nodes: int, tree_edges: np.ndarray, cut: int) -> np.ndarray:
@@ -181,7 +204,7 @@ class ConflictScorer:
     """p(match) from conflicting observations between groups of a first reconstruction.
 
     Settings (see the module docstring): ``min_conflict`` (0.3), ``cell`` (0.05),
-    ``min_projected`` (20), ``max_splits`` (64), ``max_depth`` (4).
+    ``min_projected`` (20), ``max_splits`` (64), ``max_depth`` (4), ``occlusion_margin`` (1.1).
     """
 
     name = "conflict"
@@ -190,13 +213,18 @@ class ConflictScorer:
     def __init__(
         self,
         *,
-        min_conflict: float = 0.3,
+        min_conflict: float = 0.8,
         cell: float = 0.05,
         min_projected: int = 20,
         max_splits: int = 64,
         max_depth: int = 4,
+        occlusion_margin: float = 1.1,
+        pair_rule: str = "used",
+        max_rounds: int = 3,
         num_threads: int = -1,
     ):
+        self.pair_rule = pair_rule
+        self.max_rounds = max_rounds
         if not 0.0 < min_conflict < 1.0:
             raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
         if not 0.0 < cell <= 1.0:
@@ -206,6 +234,9 @@ class ConflictScorer:
         self.min_projected = min_projected
         self.max_splits = max_splits
         self.max_depth = max_depth
+        # A projected point deeper than this times the mean depth of what the image observes
+        # in that cell is hidden behind it (the far side of an object), not missing from it.
+        self.occlusion_margin = occlusion_margin
         self.num_threads = num_threads
         self.note = (
             f"conflicting observations in one first reconstruction (Heinly et al. 2014): "
@@ -224,17 +255,44 @@ class ConflictScorer:
                 row.pair_id: row.inlier_matches
                 for row in db.iter_two_view_geometries([c.pair_id for c in inputs.candidates])
             }
-        models, mapping_seconds = first_reconstruction(
-            inputs.database, inputs.images, len(inputs.image_names) or None, self.num_threads
-        )
         pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
-        p, details = self.score_models(models, pairs, inliers)
-        details["mapping_seconds"] = round(mapping_seconds, 3)
+        p, details = self.score_rounds(inputs.database, inputs.images, pairs, inliers)
         details["seconds"] = round(time.perf_counter() - start, 3)
         self.details = details
         return PairScores(p_match=p)
 
     # -- the method -----------------------------------------------------------------------------
+
+    def score_rounds(self, database: Path, images: Path | None, pairs, inliers):
+        """Map, score, set the removed pairs aside in a private copy, map again (step 6).
+
+        A fold that joins its copies through several groups is taken apart one layer per
+        round; the rounds stop when a round removes nothing (or after ``max_rounds``).
+        """
+        p = {pid: 1.0 for pid, _, _ in pairs}
+        details: dict = {"rounds": [], "mapping_seconds": 0.0}
+        with tempfile.TemporaryDirectory(prefix="xdg-conflict-") as scratch:
+            copy = Path(scratch) / "database.db"
+            from xdg_filter.colmap.mapping import copy_database
+
+            copy_database(Path(database), copy)  # our sqlite connection is closed again here
+            for index in range(self.max_rounds):
+                models, seconds = reconstruct(copy, images, Path(scratch) / f"sparse{index}", self)
+                details["mapping_seconds"] += seconds
+                alive = [pair for pair in pairs if p[pair[0]] >= KEEP_THRESHOLD]
+                scores, found = self.score_models(models, alive, inliers)
+                newly = [pid for pid, v in scores.items() if v < KEEP_THRESHOLD]
+                for pid, v in scores.items():
+                    p[pid] = min(p[pid], v)
+                details["rounds"].append({**found, "removed": len(newly)})
+                if not newly:
+                    break
+                set_aside(copy, newly)
+        last = details["rounds"][0]
+        details["pairs_judged"] = last["pairs_judged"]
+        details["pairs_not_judged_kept"] = last["pairs_not_judged_kept"]
+        details["mapping_seconds"] = round(details["mapping_seconds"], 3)
+        return p, details
 
     def score_models(self, models, pairs, inliers) -> tuple[dict[int, float], dict]:
         """p(match) for ``pairs`` [(pair_id, image_id1, image_id2)] given pycolmap models."""
@@ -256,7 +314,11 @@ class ConflictScorer:
                 side[split.group], side[split.other] = 1, 2
                 across = side[edges[:, 0]] * side[edges[:, 1]] == 2
                 for k in np.flatnonzero(across):
-                    p[int(pair_ids[k])] = min(p[int(pair_ids[k])], float(1.0 - used[k]))
+                    if self.pair_rule == "used":
+                        value = 1.0 - used[k]
+                    else:
+                        value = 1.0 - split.pair_conflicts.get(int(k), 0.0)
+                    p[int(pair_ids[k])] = min(p[int(pair_ids[k])], float(value))
                 splits_taken.append(
                     {
                         "images": [len(split.group), len(split.other)],
@@ -299,16 +361,24 @@ class ConflictScorer:
         if len(tree) == 0:
             return []
         tree_edges = sub_edges[tree]
-        # The weakest tree edges first; both sides must hold at least two images.
-        order = np.argsort(sub_weight[tree], kind="stable")[: self.max_splits]
+        # Candidate sides: the weakest tree edges' cuts (Heinly §4.2) and the sweep cuts of
+        # the spectral order; both sides must hold at least two images.
+        sides = [
+            tree_side(len(rows), tree_edges, cut)
+            for cut in np.argsort(sub_weight[tree], kind="stable")[: self.max_splits].tolist()
+        ]
+        order = spectral_order(len(rows), sub_edges, sub_weight)
+        for cut in np.linspace(2, len(rows) - 2, min(self.max_splits, len(rows) - 3)):
+            side = np.zeros(len(rows), dtype=bool)
+            side[order[: int(round(cut))]] = True
+            sides.append(side)
         best: Split | None = None
-        for cut in order.tolist():
-            side = tree_side(len(rows), tree_edges, cut)
+        for side in sides:
             if side.sum() < 2 or (~side).sum() < 2:
                 continue
-            conflict, count = self.split_conflict(view, edges, rows[side], rows[~side])
-            if count and (best is None or conflict > best.conflict):
-                best = Split(rows[side], rows[~side], conflict, count)
+            conflict, per_pair = self.split_conflict(view, edges, rows[side], rows[~side])
+            if per_pair and (best is None or conflict > best.conflict):
+                best = Split(rows[side], rows[~side], conflict, len(per_pair), per_pair)
         if best is None or best.conflict < self.min_conflict:
             return []
         return [
@@ -317,8 +387,8 @@ class ConflictScorer:
             *self.find_splits(view, edges, weight, best.other, depth + 1),
         ]
 
-    def split_conflict(self, view: ModelView, edges, group, other) -> tuple[float, int]:
-        """Mean conflict over the candidate pairs across (group, other); and their number."""
+    def split_conflict(self, view: ModelView, edges, group, other) -> tuple[float, dict]:
+        """Mean conflict over the candidate pairs across (group, other), and each pair's."""
         side = np.zeros(view.num_images, dtype=np.int8)
         side[group], side[other] = 1, 2
         seen = side[view.obs_image]
@@ -328,7 +398,7 @@ class ConflictScorer:
         unique = np.where(count_b == 0, 1, np.where(count_a == 0, 2, 0))  # 0: shared or unseen
         obs_unique = unique[view.obs_point] == seen  # an observation of its own side's unique
         across = np.flatnonzero(side[edges[:, 0]] * side[edges[:, 1]] == 2)
-        values = []
+        values = {}
         for k in across.tolist():
             i, j = edges[k]
             if side[i] == 2:
@@ -342,8 +412,8 @@ class ConflictScorer:
                 if c is not None
             ]
             if c:
-                values.append(float(np.mean(c)))
-        return (float(np.mean(values)) if values else 0.0), len(values)
+                values[k] = float(np.mean(c))
+        return (float(np.mean(list(values.values()))) if values else 0.0), values
 
     def direction(self, view: ModelView, i: int, j: int, obs_unique: np.ndarray) -> float | None:
         """Share of i's points visible in j that are unique to i's side and land in a cell
@@ -355,8 +425,10 @@ class ConflictScorer:
         own, theirs = view.observations(i), view.observations(j)
         occupied = np.zeros(self._grid(view, j)[1], dtype=bool)
         occupied[self._own_cells(view, j)[obs_unique[theirs]]] = True
-        landed = obs_unique[own][visible] & occupied[cells]
-        return float(landed.sum() / len(visible))
+        unique = obs_unique[own][visible]
+        if unique.sum() < self.min_projected:
+            return None
+        return float((unique & occupied[cells]).sum() / unique.sum())
 
     def _grid(self, view: ModelView, j: int) -> tuple[float, int, int]:
         """(cell size in pixels, number of cells, cells per row) of image j."""
@@ -375,7 +447,7 @@ class ConflictScorer:
         """i's observations whose points j could see (indices into i's slice), and their cells.
 
         *Visible*: projected inside j, into a cell where j observes points, and not behind
-        them (depth at most ``OCCLUSION_MARGIN`` times their mean depth): a point on the far
+        them (depth at most ``occlusion_margin`` times their mean depth): a point on the far
         side of an object is hidden, not missing. Independent of the split: computed once.
         """
         key = (i, j)
@@ -392,7 +464,7 @@ class ConflictScorer:
         xy, depth = view.project(j, view.xyz[view.obs_point[view.observations(i)]])
         inside = np.flatnonzero(np.isfinite(xy[:, 0]))
         cells = cell_index(xy[inside], size, cells_w)
-        seen = (count[cells] > 0) & (depth[inside] <= OCCLUSION_MARGIN * mean_depth[cells])
+        seen = (count[cells] > 0) & (depth[inside] <= self.occlusion_margin * mean_depth[cells])
         self._cache[key] = (inside[seen], cells[seen])
         return self._cache[key]
 
@@ -401,27 +473,47 @@ def cell_index(xy: np.ndarray, size: float, cells_w: int) -> np.ndarray:
     return (xy[:, 1] // size).astype(np.int64) * cells_w + (xy[:, 0] // size).astype(np.int64)
 
 
-def first_reconstruction(database: Path, images: Path | None, images_total, num_threads):
-    """pycolmap incremental mapping of a copy of ``database``: (models, seconds).
+def reconstruct(database: Path, images: Path | None, output: Path, scorer: ConflictScorer):
+    """pycolmap incremental mapping (seed 0) of ``database``: (models, seconds)."""
+    import pycolmap
+
+    from xdg_filter.colmap.mapping import run_mapping
+
+    result = run_mapping(
+        database,
+        images,
+        output,
+        images_total=0,
+        num_threads=scorer.num_threads,
+        seed=0,
+        progress=False,
+    )
+    return [pycolmap.Reconstruction(str(m.path)) for m in result.models], result.seconds
+
+
+def set_aside(database: Path, pair_ids: list[int]) -> None:
+    """DEGENERATE with no inliers for ``pair_ids`` in our private copy, so the next mapping
+    ignores them (the same neutral edit as ``xdg_filter.demo.build.neutralise_pairs``; the
+    user's database is edited only by the pipeline)."""
+    import pycolmap
+
+    degenerate = pycolmap.TwoViewGeometry(config=pycolmap.TwoViewGeometryConfiguration.DEGENERATE)
+    with pycolmap.Database.open(str(database)) as db:
+        for pair_id in pair_ids:
+            db.update_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), degenerate)
+
+
+def first_reconstruction(database: Path, images: Path | None, num_threads: int = -1):
+    """One pycolmap incremental mapping of a copy of ``database``: (models, seconds).
 
     The copy is made with SQLite's backup API and our connection is closed before pycolmap
     opens the copy (notes §1.6); the user's file is only read.
     """
-    import pycolmap
-
-    from xdg_filter.colmap.mapping import copy_database, run_mapping
+    from xdg_filter.colmap.mapping import copy_database
 
     with tempfile.TemporaryDirectory(prefix="xdg-conflict-") as scratch:
         copy = Path(scratch) / "database.db"
         copy_database(Path(database), copy)
-        result = run_mapping(
-            copy,
-            images,
-            Path(scratch) / "sparse",
-            images_total=images_total or 0,
-            num_threads=num_threads,
-            seed=0,
-            progress=False,
+        return reconstruct(
+            copy, images, Path(scratch) / "sparse", ConflictScorer(num_threads=num_threads)
         )
-        models = [pycolmap.Reconstruction(str(m.path)) for m in result.models]
-    return models, result.seconds

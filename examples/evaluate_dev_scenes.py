@@ -1,0 +1,168 @@
+"""The weight-free scorers on the rendered development scenes: is the fold repaired?
+
+    python examples/evaluate_dev_scenes.py                        # every kind, seeds 0-2
+    python examples/evaluate_dev_scenes.py --scene turntable --seed 0 --seed 1
+    python examples/evaluate_dev_scenes.py --sensitivity          # the conflict scorer's table
+
+Each scene (``xdg_filter.demo``: the street and the tabletop kinds) is rendered, matched and
+labelled once and cached under ``--cache`` (default ``~/.cache/xdg-filter/dev-scenes``). Then
+per scene: the unfiltered mapping, and per scorer the mapping after removing the pairs it
+scores below tau = 0.8, each judged against the renderer's truth (``xdg_filter.demo.fold``:
+*correct*: one model, every camera where it was rendered; *split*: every camera right, but
+in several models, which is not a repair). Printed: pairs
+removed, doppelganger pairs kept, true pairs removed, the verdict and the model sizes.
+
+``--sensitivity`` maps the conflict scorer's first reconstruction once per scene and then
+scores it with every setting at its default and at -50 % / +50 % (one setting changed at a
+time), printing the verdict of each cell.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pickle
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import pycolmap
+
+from xdg_filter.colmap.database import ColmapDatabase
+from xdg_filter.demo.build import DemoScene, build_demo, neutralise_pairs, run_mapping
+from xdg_filter.demo.fold import fold_report
+from xdg_filter.demo.objects import OBJECT_KINDS, ObjectSceneOptions
+from xdg_filter.demo.scene import SceneOptions
+from xdg_filter.scorers.base import ScoringInputs
+from xdg_filter.scorers.conflict import ConflictScorer
+from xdg_filter.scorers.geometric import GeometricScorer
+
+DEFAULT_CACHE = Path.home() / ".cache" / "xdg-filter" / "dev-scenes"
+KINDS = ("street", *OBJECT_KINDS)
+THRESHOLD = 0.8
+
+# Each setting of the conflict scorer at its default, -50 % and +50 % (occlusion_margin is a
+# factor: its excess over 1 is what is varied).
+SENSITIVITY = {
+    "min_conflict": (0.8, 0.4, 0.9),  # +50 % would pass 1: the most a share can be
+    "cell": (0.05, 0.025, 0.075),
+    "min_projected": (20, 10, 30),
+    "occlusion_margin": (1.1, 1.05, 1.15),
+    "max_splits": (64, 32, 96),
+    "max_depth": (4, 2, 6),
+    "max_rounds": (3, 2, 5),
+}
+
+
+def cached_scene(cache: Path, kind: str, seed: int) -> DemoScene:
+    folder = cache / f"{kind}_{seed}"
+    record = folder / "demo.pkl"
+    if record.exists():
+        return pickle.loads(record.read_bytes())
+    if folder.exists():
+        shutil.rmtree(folder)
+    options = SceneOptions(seed=seed) if kind == "street" else ObjectSceneOptions(kind, seed)
+    demo = build_demo(folder / "scene", options)
+    record.write_bytes(pickle.dumps(demo))
+    return demo
+
+
+def candidates_of(demo: DemoScene):
+    with ColmapDatabase.open(demo.database_path, writable=False) as db:
+        candidates = db.list_pairs(15).candidates
+        inliers = {
+            row.pair_id: row.inlier_matches
+            for row in db.iter_two_view_geometries([c.pair_id for c in candidates])
+        }
+    return candidates, inliers
+
+
+def judge(demo: DemoScene, removed: list[int], workdir: Path) -> dict:
+    """Map a copy of the scene without ``removed`` and compare it with the truth."""
+    folder = Path(tempfile.mkdtemp(dir=workdir))
+    database = folder / "database.db"
+    shutil.copy(demo.database_path, database)
+    neutralise_pairs(database, removed)
+    report = fold_report(run_mapping(database, demo.image_path, folder / "sparse"), demo)
+    doppelgangers = set(demo.doppelganger_pair_ids)
+    return {
+        "removed": len(removed),
+        "dg kept": f"{len(doppelgangers - set(removed))}/{len(doppelgangers)}",
+        "true removed": len(set(removed) - doppelgangers),
+        "verdict": verdict(report),
+        "models": " + ".join(str(m.num_reg_images) for m in report.models) or "0",
+    }
+
+
+def verdict(report) -> str:
+    """FOLDED; misplaced (some camera off, not at its twin's place); split (every camera right
+    but in several models: not repaired); correct (one model, every camera right)."""
+    if report.folded:
+        return "FOLDED"
+    if not report.correct:
+        return "misplaced"
+    return "correct" if len(report.models) == 1 else "split"
+
+
+def removed_by(p_match: dict[int, float]) -> list[int]:
+    return sorted(pid for pid, p in p_match.items() if p < THRESHOLD)
+
+
+def scene_rows(demo: DemoScene, workdir: Path) -> list[dict]:
+    candidates, _ = candidates_of(demo)
+    rows = [{"run": "unfiltered", **judge(demo, [], workdir)}]
+    for scorer in (GeometricScorer(), ConflictScorer(num_threads=2)):
+        scores = scorer.score(ScoringInputs(candidates, demo.database_path, demo.image_path))
+        rows.append({"run": scorer.name, **judge(demo, removed_by(scores.p_match), workdir)})
+    return rows
+
+
+def sensitivity_row(demo: DemoScene, workdir: Path) -> dict:
+    candidates, inliers = candidates_of(demo)
+    pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in candidates]
+    row = {}
+    for name, (default, *changed) in SENSITIVITY.items():
+        for value in [default, *changed] if name == "min_conflict" else changed:
+            settings = {} if value == default else {name: value}
+            scorer = ConflictScorer(num_threads=2, **settings)
+            p, _ = scorer.score_rounds(demo.database_path, demo.image_path, pairs, inliers)
+            key = "default" if value == default else f"{name}={value:g}"
+            row[key] = judge(demo, removed_by(p), workdir)["verdict"]
+    return row
+
+
+def print_table(rows: list[dict]) -> None:
+    keys = list(dict.fromkeys(k for row in rows for k in row))
+    widths = {k: max(len(k), *(len(str(row.get(k, ""))) for row in rows)) for k in keys}
+    print("| " + " | ".join(k.ljust(widths[k]) for k in keys) + " |")
+    print("|" + "|".join("-" * (widths[k] + 2) for k in keys) + "|")
+    for row in rows:
+        print("| " + " | ".join(str(row.get(k, "")).ljust(widths[k]) for k in keys) + " |")
+    sys.stdout.flush()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scene", action="append", choices=KINDS, help="default: all kinds")
+    parser.add_argument("--seed", action="append", type=int, help="default: 0, 1, 2")
+    parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE)
+    parser.add_argument("--sensitivity", action="store_true")
+    args = parser.parse_args(argv)
+    pycolmap.logging.minloglevel = 2
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="xdg-dev-scenes-") as scratch:
+        for kind in args.scene or KINDS:
+            for seed in args.seed or (0, 1, 2):
+                demo = cached_scene(args.cache, kind, seed)
+                label = {"scene": f"{kind} {seed}"}
+                if args.sensitivity:
+                    rows.append({**label, **sensitivity_row(demo, Path(scratch))})
+                else:
+                    rows += [{**label, **row} for row in scene_rows(demo, Path(scratch))]
+                print(f"{kind} {seed}: done", file=sys.stderr)
+    print_table(rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,72 @@
+"""The tabletop development scenes: known doppelgangers that fold plain COLMAP mapping."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from xdg_filter.demo.build import build_demo, neutralise_pairs, run_mapping
+from xdg_filter.demo.fold import fold_report
+from xdg_filter.demo.objects import OBJECT_KINDS, ObjectSceneOptions, make_object_scene
+from xdg_filter.demo.scene import Camera
+
+SMALL = dict(width=200, height=150, focal_length=210.0, supersampling=1)
+
+
+def _twin_camera(scene, camera: Camera) -> Camera:
+    """The camera moved with the twin transform: it sees copy B as ``camera`` sees copy A."""
+    R, t = scene.copy_transform
+    center = R @ camera.center + t
+    rotation = camera.R @ R.T
+    return Camera("twin.png", camera.K, rotation, -rotation @ center, camera.width, camera.height)
+
+
+@pytest.mark.parametrize("kind", ["turntable", "duplicates"])
+def test_the_twin_camera_sees_the_same_object_and_other_context(kind):
+    scene = make_object_scene(ObjectSceneOptions(kind=kind, **SMALL))
+    camera = max(
+        scene.cameras, key=lambda c: scene.copy_fractions(c)[0] - scene.copy_fractions(c)[1]
+    )
+    twin = _twin_camera(scene, camera)
+    image, twin_image = scene.render(camera), scene.render(twin)
+    _, quads = scene.cast(camera, np.array([[100.0, 75.0]]))
+    assert scene.quads[int(quads[0])].copy == 0  # the image centre is on copy A
+    # The same texture; the turntable's back face is lit 10 % darker than its front.
+    patch, twin_patch = (x[70:80, 95:105].astype(float).ravel() for x in (image, twin_image))
+    assert np.corrcoef(patch, twin_patch)[0, 1] > 0.99
+    assert not np.array_equal(image, twin_image)  # the table differs
+
+
+def test_the_same_seed_renders_the_same_images_and_another_seed_other_ones():
+    first, again, other = (
+        make_object_scene(ObjectSceneOptions(seed=s, **SMALL)) for s in (3, 3, 4)
+    )
+    assert np.array_equal(first.render(first.cameras[5]), again.render(again.cameras[5]))
+    assert not np.array_equal(first.render(first.cameras[5]), other.render(other.cameras[5]))
+
+
+def test_an_unknown_kind_is_refused():
+    with pytest.raises(ValueError, match="kind must be one of"):
+        ObjectSceneOptions(kind="castle")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", OBJECT_KINDS)
+def test_each_kind_folds_unfiltered_and_maps_correctly_without_its_doppelganger_pairs(
+    kind, tmp_path
+):
+    demo = build_demo(tmp_path / "scene", ObjectSceneOptions(kind=kind))
+    assert demo.doppelganger_pairs
+    reports = {}
+    for label, removed in (("plain", []), ("known", demo.doppelganger_pair_ids)):
+        folder = tmp_path / label
+        folder.mkdir()
+        shutil.copy(demo.database_path, folder / "database.db")
+        neutralise_pairs(folder / "database.db", removed)
+        reports[label] = fold_report(
+            run_mapping(folder / "database.db", demo.image_path, folder / "sparse"), demo
+        )
+    assert reports["plain"].folded
+    assert reports["known"].correct and len(reports["known"].models) == 1

@@ -1,0 +1,120 @@
+"""The conflict scorer, on real pycolmap databases and real rendered scenes (no mocks)."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+
+import numpy as np
+import pytest
+
+from xdg_filter.colmap.database import ColmapDatabase
+from xdg_filter.scorers import ScorerOptions, make_scorer
+from xdg_filter.scorers.base import ScoringInputs
+from xdg_filter.scorers.conflict import (
+    ConflictScorer,
+    maximum_spanning_tree,
+    spectral_order,
+    tree_side,
+)
+
+
+def _inputs(database, images=None) -> ScoringInputs:
+    with ColmapDatabase.open(database, writable=False) as db:
+        candidates = db.list_pairs(15).candidates
+        names = db.image_names()
+    return ScoringInputs(candidates, database, images, names)
+
+
+def _two_cliques(size: int, weak: float):
+    """Two cliques of ``size`` nodes, joined by one edge of weight ``weak``."""
+    edges, weights = [], []
+    for offset in (0, size):
+        for a in range(size):
+            for b in range(a + 1, size):
+                edges.append((offset + a, offset + b))
+                weights.append(10.0)
+    edges.append((size - 1, size))
+    weights.append(weak)
+    return np.array(edges), np.array(weights)
+
+
+def test_the_spanning_tree_keeps_the_heavy_edges_and_its_weak_edge_cuts_the_cliques_apart():
+    edges, weights = _two_cliques(5, weak=0.5)
+    tree = maximum_spanning_tree(10, edges, weights)
+    assert len(tree) == 9
+    bridge = int(np.flatnonzero(weights[tree] == 0.5)[0])
+    side = tree_side(10, edges[tree], bridge)
+    assert sorted(np.flatnonzero(side).tolist()) in ([0, 1, 2, 3, 4], [5, 6, 7, 8, 9])
+
+
+def test_the_spectral_order_puts_each_clique_on_one_side():
+    edges, weights = _two_cliques(6, weak=1.0)
+    order = spectral_order(12, edges, weights)
+    assert set(order[:6].tolist()) in ({0, 1, 2, 3, 4, 5}, {6, 7, 8, 9, 10, 11})
+
+
+def test_the_scorer_is_picked_by_name():
+    assert make_scorer("conflict", ScorerOptions()).name == "conflict"
+
+
+def test_a_fold_without_unique_structure_is_kept_and_the_database_is_only_read(synthetic):
+    """Every 3D point of the synthetic copies is duplicated: nothing unique can conflict, so
+    the scorer judges every pair and keeps every pair, and says so; the file is unchanged."""
+    digest = hashlib.sha256(synthetic.database.read_bytes()).hexdigest()
+    scorer = ConflictScorer()
+    scores = scorer.score(_inputs(synthetic.database)).p_match
+    assert set(scores.values()) == {1.0}
+    assert scorer.details["pairs_judged"] == len(scores)
+    assert scorer.details["rounds"][0]["splits"] == []
+    assert hashlib.sha256(synthetic.database.read_bytes()).hexdigest() == digest
+
+
+def test_pairs_of_images_outside_every_model_are_kept_and_counted(synthetic):
+    inputs = _inputs(synthetic.database)
+    pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
+    p, details = ConflictScorer().score_models([], pairs, {})
+    assert set(p.values()) == {1.0}
+    assert details["pairs_judged"] == 0 and details["pairs_not_judged_kept"] == len(pairs)
+
+
+@pytest.fixture(scope="module")
+def turntable(tmp_path_factory):
+    from xdg_filter.demo.build import build_demo
+    from xdg_filter.demo.objects import ObjectSceneOptions
+
+    return build_demo(tmp_path_factory.mktemp("turntable") / "scene", ObjectSceneOptions())
+
+
+@pytest.mark.slow
+def test_the_turntable_folded_unfiltered_maps_correctly_in_one_model_after_the_scorer(
+    turntable, tmp_path
+):
+    from xdg_filter.demo.build import neutralise_pairs, run_mapping
+    from xdg_filter.demo.fold import fold_report
+
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    shutil.copy(turntable.database_path, plain / "database.db")
+    unfiltered = fold_report(
+        run_mapping(plain / "database.db", turntable.image_path, plain / "sparse"), turntable
+    )
+    assert unfiltered.folded
+
+    inputs = _inputs(turntable.database_path, turntable.image_path)
+    scores = ConflictScorer().score(inputs).p_match
+    removed = [pid for pid, p in scores.items() if p < 0.8]
+    doppelgangers = set(turntable.doppelganger_pair_ids)
+    assert len(set(removed) & doppelgangers) > 0.8 * len(doppelgangers)
+    assert len(set(removed) - doppelgangers) < 0.1 * len(removed)
+
+    filtered = tmp_path / "filtered"
+    filtered.mkdir()
+    shutil.copy(turntable.database_path, filtered / "database.db")
+    neutralise_pairs(filtered / "database.db", removed)
+    report = fold_report(
+        run_mapping(filtered / "database.db", turntable.image_path, filtered / "sparse"),
+        turntable,
+    )
+    assert report.correct and len(report.models) == 1
+    assert report.models[0].num_reg_images == len(turntable.images)
