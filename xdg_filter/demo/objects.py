@@ -6,9 +6,9 @@ street:
 
 - ``turntable``: one box whose front and back carry one texture (the back lit 10 % darker)
   and whose two sides carry another, so it looks the same after half a turn; it stands on a
-  large textured table and the cameras circle it. Copy A is the front and right face, copy B the back and left face; the
-  twin transform is the half turn about the box's vertical axis. The table is unique, so the
-  true structure can be recovered.
+  large textured table and the cameras circle it. Copy A is the front and right face, copy B
+  the back and left face; the twin transform is the half turn about the box's vertical axis.
+  The table is unique, so the true structure can be recovered.
 - ``duplicates``: two identical boxes (four different faces each, the same four on both) on a
   shared textured table; the cameras go round both on an ellipse, each turning towards the
   nearer box. Copy B = copy A moved along x.
