@@ -295,11 +295,12 @@ class ConflictScorer:
         return p, details
 
     def score_models(self, models, pairs, inliers) -> tuple[dict[int, float], dict]:
-        """p(match) for ``pairs`` [(pair_id, image_id1, image_id2)] given pycolmap models."""
+        """p(match) for ``pairs`` [(pair_id, image_id1, image_id2)] given pycolmap models (or
+        :class:`ModelView` s)."""
         p = {pid: 1.0 for pid, _, _ in pairs}
         judged, splits_taken = 0, []
         for rec in models:
-            view = ModelView.from_reconstruction(rec)
+            view = rec if isinstance(rec, ModelView) else ModelView.from_reconstruction(rec)
             self._cache: dict = {}
             row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
             inside = [(pid, row[a], row[b]) for pid, a, b in pairs if a in row and b in row]
@@ -388,74 +389,75 @@ class ConflictScorer:
         ]
 
     def split_conflict(self, view: ModelView, edges, group, other) -> tuple[float, dict]:
-        """Mean conflict over the candidate pairs across (group, other), and each pair's."""
+        """Mean conflict over the candidate pairs across (group, other), and each pair's.
+
+        A pair's conflict is the mean over its two directions that have at least
+        ``min_projected`` visible unique points (:meth:`direction_entries`); in one direction,
+        the share of i's visible points unique to i's side that land in a cell where j
+        observes points unique to j's side. Vectorised over all pairs of the split.
+        """
         side = np.zeros(view.num_images, dtype=np.int8)
         side[group], side[other] = 1, 2
         seen = side[view.obs_image]
-        active = seen > 0
-        count_a = np.bincount(view.obs_point[active & (seen == 1)], minlength=len(view.xyz))
-        count_b = np.bincount(view.obs_point[active & (seen == 2)], minlength=len(view.xyz))
+        count_a = np.bincount(view.obs_point[seen == 1], minlength=len(view.xyz))
+        count_b = np.bincount(view.obs_point[seen == 2], minlength=len(view.xyz))
         unique = np.where(count_b == 0, 1, np.where(count_a == 0, 2, 0))  # 0: shared or unseen
-        obs_unique = unique[view.obs_point] == seen  # an observation of its own side's unique
+        obs_unique = (unique[view.obs_point] == seen) & (seen > 0)
+        occupied = np.zeros(self._grids(view)[1], dtype=bool)
+        occupied[self._grids(view)[0][obs_unique]] = True
         across = np.flatnonzero(side[edges[:, 0]] * side[edges[:, 1]] == 2)
-        values = {}
-        for k in across.tolist():
-            i, j = edges[k]
-            if side[i] == 2:
-                i, j = j, i
-            c = [
-                c
-                for c in (
-                    self.direction(view, i, j, obs_unique),
-                    self.direction(view, j, i, obs_unique),
-                )
-                if c is not None
-            ]
-            if c:
-                values[k] = float(np.mean(c))
+        if len(across) == 0:
+            return 0.0, {}
+        entries = [self.direction_entries(view, *edges[k]) for k in across.tolist()]
+        entries += [self.direction_entries(view, *edges[k][::-1]) for k in across.tolist()]
+        lengths = np.array([len(e[0]) for e in entries])
+        segment = np.repeat(np.arange(len(entries)), lengths)
+        obs = np.concatenate([e[0] for e in entries])
+        cells = np.concatenate([e[1] for e in entries])
+        mine = obs_unique[obs]
+        num_unique = np.bincount(segment, weights=mine, minlength=len(entries))
+        landed = np.bincount(segment, weights=mine & occupied[cells], minlength=len(entries))
+        judged = num_unique >= self.min_projected
+        share = np.where(judged, landed / np.maximum(num_unique, 1), 0.0)
+        both = judged.reshape(2, -1)
+        total = share.reshape(2, -1).sum(0)
+        values = {
+            int(k): float(total[n] / both[:, n].sum())
+            for n, k in enumerate(across.tolist())
+            if both[:, n].any()
+        }
         return (float(np.mean(list(values.values()))) if values else 0.0), values
 
-    def direction(self, view: ModelView, i: int, j: int, obs_unique: np.ndarray) -> float | None:
-        """Share of i's points visible in j that are unique to i's side and land in a cell
-        where j observes points unique to its own side (points j observes too count as
-        agreement, so the share is over all of i's visible points)."""
-        visible, cells = self._visible(view, i, j)
-        if len(visible) < self.min_projected:
-            return None
-        own, theirs = view.observations(i), view.observations(j)
-        occupied = np.zeros(self._grid(view, j)[1], dtype=bool)
-        occupied[self._own_cells(view, j)[obs_unique[theirs]]] = True
-        unique = obs_unique[own][visible]
-        if unique.sum() < self.min_projected:
-            return None
-        return float((unique & occupied[cells]).sum() / unique.sum())
+    def _grids(self, view: ModelView) -> tuple[np.ndarray, int, np.ndarray]:
+        """Every observation's cell in its own image (global cell ids), the number of cells
+        of all images, and each image's first global cell id."""
+        if "grids" not in self._cache:
+            sizes = self.cell * view.sizes.max(1)
+            widths = (view.sizes[:, 0] // sizes).astype(np.int64) + 1
+            counts = ((view.sizes[:, 1] // sizes).astype(np.int64) + 1) * widths
+            offsets = np.concatenate([[0], np.cumsum(counts)])
+            rows = view.obs_image
+            own = (view.obs_xy[:, 1] // sizes[rows]).astype(np.int64) * widths[rows] + (
+                view.obs_xy[:, 0] // sizes[rows]
+            ).astype(np.int64)
+            self._cache["grids"] = (own + offsets[rows], int(offsets[-1]), offsets)
+        return self._cache["grids"]
 
-    def _grid(self, view: ModelView, j: int) -> tuple[float, int, int]:
-        """(cell size in pixels, number of cells, cells per row) of image j."""
-        size = self.cell * float(view.sizes[j].max())
-        cells_w = int(view.sizes[j, 0] // size) + 1
-        return size, (int(view.sizes[j, 1] // size) + 1) * cells_w, cells_w
-
-    def _own_cells(self, view: ModelView, j: int) -> np.ndarray:
-        key = ("own", j)
-        if key not in self._cache:
-            size, _, cells_w = self._grid(view, j)
-            self._cache[key] = cell_index(view.obs_xy[view.observations(j)], size, cells_w)
-        return self._cache[key]
-
-    def _visible(self, view: ModelView, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
-        """i's observations whose points j could see (indices into i's slice), and their cells.
+    def direction_entries(self, view: ModelView, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """i's observations whose points j could see (global observation ids), and the global
+        cells of j they fall in.
 
         *Visible*: projected inside j, into a cell where j observes points, and not behind
         them (depth at most ``occlusion_margin`` times their mean depth): a point on the far
         side of an object is hidden, not missing. Independent of the split: computed once.
         """
-        key = (i, j)
+        key = (int(i), int(j))
         if key in self._cache:
             return self._cache[key]
-        size, num_cells, cells_w = self._grid(view, j)
+        own_cells, _, offsets = self._grids(view)
         theirs = view.observations(j)
-        their_cells = self._own_cells(view, j)
+        their_cells = own_cells[theirs] - offsets[j]
+        num_cells = int(offsets[j + 1] - offsets[j])
         _, their_depth = view.project(j, view.xyz[view.obs_point[theirs]])
         count = np.bincount(their_cells, minlength=num_cells)
         mean_depth = np.bincount(
@@ -463,9 +465,13 @@ class ConflictScorer:
         ) / np.maximum(count, 1)
         xy, depth = view.project(j, view.xyz[view.obs_point[view.observations(i)]])
         inside = np.flatnonzero(np.isfinite(xy[:, 0]))
-        cells = cell_index(xy[inside], size, cells_w)
+        size = self.cell * float(view.sizes[j].max())
+        cells = cell_index(xy[inside], size, int(view.sizes[j, 0] // size) + 1)
         seen = (count[cells] > 0) & (depth[inside] <= self.occlusion_margin * mean_depth[cells])
-        self._cache[key] = (inside[seen], cells[seen])
+        self._cache[key] = (
+            (inside[seen] + view.starts[i]).astype(np.int32),  # int32: 1.3 M pairs x 2 at 10k
+            (cells[seen] + offsets[j]).astype(np.int32),
+        )
         return self._cache[key]
 
 

@@ -1,0 +1,137 @@
+"""Scale benchmark of the conflict scorer: seconds and peak memory, and the share of mapping.
+
+    python benchmarks/bench_conflict.py                          # 10,000 images, 1,000,000 pairs
+    python benchmarks/bench_conflict.py --images 1000 --pairs 100000          # a tenth
+
+pycolmap cannot map 10,000 images on a 2-core machine in a benchmark's time (its synthetic
+dataset generator alone took 103 s for 1,000 images), so the scorer's own part is measured on a
+synthetic first reconstruction built in numpy (:class:`~xdg_filter.scorers.conflict.ModelView`):
+cameras along a walk facing a wall of 3D points, each camera observing the points within its
+view, every image paired with its next ``pairs / images`` images, inliers = the points a pair
+shares. No fold: every candidate split is evaluated and none is taken (the search is the cost;
+a taken split only adds a search on each side). Each size runs in a fresh process, so its peak
+memory (ru_maxrss) is its own; a tenth-size run in the same call shows how it grows. The share
+spent in mapping is measured on real scenes in the README's scene table (``details`` of the
+scorer: ``mapping_seconds`` against ``seconds``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+POINT_SPACING = 0.6  # world units between wall points
+VIEW_HALF_WIDTH = 30.0  # a camera observes the wall points within this distance along x
+CAMERA_SPACING = 0.5
+
+
+def synthetic_view(num_images: int, num_pairs: int):
+    """A ModelView of a walk past a wall, the candidate pairs and their inlier matches."""
+    import pycolmap
+
+    from xdg_filter.scorers.conflict import ModelView
+
+    camera = pycolmap.Camera.create(1, pycolmap.CameraModelId.PINHOLE, 500.0, 1000, 1000)
+    centers = np.arange(num_images) * CAMERA_SPACING
+    num_points = int((centers[-1] + 2 * VIEW_HALF_WIDTH) / POINT_SPACING) + 1
+    px = np.arange(num_points) * POINT_SPACING - VIEW_HALF_WIDTH
+    xyz = np.stack([px, np.full(num_points, 10.0), np.zeros(num_points)], axis=1)
+    first = np.searchsorted(px, centers - VIEW_HALF_WIDTH)
+    last = np.searchsorted(px, centers + VIEW_HALF_WIDTH)
+    counts = last - first
+    obs_image = np.repeat(np.arange(num_images), counts)
+    obs_point = np.concatenate([np.arange(a, b) for a, b in zip(first, last, strict=True)])
+    # Camera looks along +y: x_cam = x - c, y_cam = -z, z_cam = y.
+    R = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    poses = np.zeros((num_images, 3, 4))
+    poses[:, :, :3] = R
+    poses[:, :, 3] = -(np.stack([centers, np.zeros(num_images), np.zeros(num_images)], 1) @ R.T)
+    cam_points = xyz[obs_point] - np.stack([centers[obs_image], 0 * obs_image, 0 * obs_image], 1)
+    obs_xy = np.stack(
+        [500.0 * cam_points[:, 0] / 10.0 + 500.0, np.full(len(obs_point), 500.0)], axis=1
+    )
+    keypoint_point = {i: np.arange(first[i], last[i], dtype=np.int64) for i in range(num_images)}
+    view = ModelView(
+        image_ids=np.arange(1, num_images + 1, dtype=np.int64),
+        cam_from_world=poses,
+        cameras=[camera] * num_images,
+        sizes=np.tile([1000.0, 1000.0], (num_images, 1)),
+        obs_image=obs_image,
+        obs_point=obs_point,
+        obs_xy=obs_xy,
+        xyz=xyz,
+        keypoint_point=keypoint_point,
+        starts=np.concatenate([[0], np.cumsum(counts)]),
+    )
+    window = int(np.ceil(num_pairs / num_images))
+    pairs, inliers = [], {}
+    for i in range(num_images):
+        for j in range(i + 1, min(num_images, i + window + 1)):
+            common = np.arange(first[j], last[i])
+            if len(common) < 15 or len(pairs) >= num_pairs:
+                continue
+            pair_id = pycolmap.image_pair_to_pair_id(i + 1, j + 1)
+            pairs.append((pair_id, i + 1, j + 1))
+            inliers[pair_id] = np.stack([common - first[i], common - first[j]], 1).astype(np.uint32)
+    return view, pairs, inliers
+
+
+def measure(num_images: int, num_pairs: int) -> dict:
+    from xdg_filter.scorers.conflict import ConflictScorer
+
+    start = time.perf_counter()
+    view, pairs, inliers = synthetic_view(num_images, num_pairs)
+    built = time.perf_counter() - start
+    start = time.perf_counter()
+    p, details = ConflictScorer().score_models([view], pairs, inliers)
+    seconds = time.perf_counter() - start
+    return {
+        "images": num_images,
+        "pairs": len(pairs),
+        "observations": int(view.obs_point.size),
+        "build s": round(built, 1),
+        "score s": round(seconds, 1),
+        "peak GiB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
+        "splits taken": len(details["splits"]),
+        "kept": sum(v == 1.0 for v in p.values()),
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--images", type=int, default=10000)
+    parser.add_argument("--pairs", type=int, default=1000000)
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        print(json.dumps(measure(args.images, args.pairs)))
+        return 0
+    rows = []
+    for images, pairs in ((args.images // 10, args.pairs // 10), (args.images, args.pairs)):
+        out = subprocess.run(
+            [sys.executable, __file__, "--child", "--images", str(images), "--pairs", str(pairs)],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+        print(json.dumps(rows[-1]), file=sys.stderr)
+    keys = list(rows[0])
+    print("| " + " | ".join(keys) + " |")
+    print("|" + "---|" * len(keys))
+    for row in rows:
+        print("| " + " | ".join(str(row[k]) for k in keys) + " |")
+    if len(rows) == 2:
+        ratio = rows[1]["score s"] / max(rows[0]["score s"], 1e-9)
+        print(f"\nscore time ratio (full / tenth): {ratio:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
