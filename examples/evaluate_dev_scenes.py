@@ -34,7 +34,7 @@ from xdg_filter.demo.fold import fold_report
 from xdg_filter.demo.objects import OBJECT_KINDS, ObjectSceneOptions
 from xdg_filter.demo.scene import SceneOptions
 from xdg_filter.scorers.base import ScoringInputs
-from xdg_filter.scorers.conflict import ConflictScorer
+from xdg_filter.scorers.conflict import ConflictScorer, first_reconstruction
 from xdg_filter.scorers.geometric import GeometricScorer
 
 DEFAULT_CACHE = Path.home() / ".cache" / "xdg-filter" / "dev-scenes"
@@ -42,13 +42,14 @@ KINDS = ("street", *OBJECT_KINDS)
 THRESHOLD = 0.8
 
 # Each setting of the conflict scorer at its default, -50 % and +50 % (occlusion_margin is a
-# factor: its excess over 1 is what is varied).
+# factor: its excess over 1 is what is varied). max_splits (64) is left out: it caps the search
+# on large models and tries every cut of these 32-40 image scenes at 32 or 96 alike.
 SENSITIVITY = {
-    "min_conflict": (0.8, 0.4, 0.9),  # +50 % would pass 1: the most a share can be
+    # min_conflict is a share (at most 1): -50 % of it, and -/+50 % of its margin below 1.
+    "min_conflict": (0.8, 0.4, 0.7, 0.9),
     "cell": (0.05, 0.025, 0.075),
     "min_projected": (20, 10, 30),
     "occlusion_margin": (1.1, 1.05, 1.15),
-    "max_splits": (64, 32, 96),
     "max_depth": (4, 2, 6),
     "max_rounds": (3, 2, 5),
 }
@@ -120,12 +121,13 @@ def scene_rows(demo: DemoScene, workdir: Path) -> list[dict]:
 def sensitivity_row(demo: DemoScene, workdir: Path) -> dict:
     candidates, inliers = candidates_of(demo)
     pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in candidates]
+    first = first_reconstruction(demo.database_path, demo.image_path, 2)  # the same in every cell
     row = {}
     for name, (default, *changed) in SENSITIVITY.items():
         for value in [default, *changed] if name == "min_conflict" else changed:
             settings = {} if value == default else {name: value}
             scorer = ConflictScorer(num_threads=2, **settings)
-            p, _ = scorer.score_rounds(demo.database_path, demo.image_path, pairs, inliers)
+            p, _ = scorer.score_rounds(demo.database_path, demo.image_path, pairs, inliers, first)
             key = "default" if value == default else f"{name}={value:g}"
             row[key] = judge(demo, removed_by(p), workdir)["verdict"]
     return row

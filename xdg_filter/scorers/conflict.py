@@ -263,11 +263,13 @@ class ConflictScorer:
 
     # -- the method -----------------------------------------------------------------------------
 
-    def score_rounds(self, database: Path, images: Path | None, pairs, inliers):
+    def score_rounds(self, database: Path, images: Path | None, pairs, inliers, first=None):
         """Map, score, set the removed pairs aside in a private copy, map again (step 6).
 
         A fold that joins its copies through several groups is taken apart one layer per
         round; the rounds stop when a round removes nothing (or after ``max_rounds``).
+        ``first``: the first round's (models, seconds) when already mapped (a sweep over
+        settings maps once).
         """
         p = {pid: 1.0 for pid, _, _ in pairs}
         details: dict = {"rounds": [], "mapping_seconds": 0.0}
@@ -277,7 +279,10 @@ class ConflictScorer:
 
             copy_database(Path(database), copy)  # our sqlite connection is closed again here
             for index in range(self.max_rounds):
-                models, seconds = reconstruct(copy, images, Path(scratch) / f"sparse{index}", self)
+                if index == 0 and first is not None:
+                    models, seconds = first
+                else:
+                    models, seconds = reconstruct(copy, images, Path(scratch) / f"s{index}", self)
                 details["mapping_seconds"] += seconds
                 alive = [pair for pair in pairs if p[pair[0]] >= KEEP_THRESHOLD]
                 scores, found = self.score_models(models, alive, inliers)
