@@ -46,7 +46,7 @@ THRESHOLD = 0.8
 # on large models and tries every cut of these 32-40 image scenes at 32 or 96 alike.
 SENSITIVITY = {
     # min_conflict is a share (at most 1): -50 % of it, and -/+50 % of its margin below 1.
-    "min_conflict": (0.8, 0.4, 0.7, 0.9),
+    "min_conflict": (0.7, 0.35, 0.55, 0.85),
     "cell": (0.05, 0.025, 0.075),
     "min_projected": (20, 10, 30),
     "occlusion_margin": (1.1, 1.05, 1.15),
@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
                     rows.append({**label, **sensitivity_row(demo, Path(scratch))})
                 else:
                     rows += [{**label, **row} for row in scene_rows(demo, Path(scratch))]
-                print(f"{kind} {seed}: done", file=sys.stderr)
+                print(f"{kind} {seed}: {rows[-1]}", file=sys.stderr, flush=True)
     print_table(rows)
     return 0
 

@@ -203,7 +203,7 @@ def tree_side(num_nodes: int, tree_edges: np.ndarray, cut: int) -> np.ndarray:
 class ConflictScorer:
     """p(match) from conflicting observations between groups of a first reconstruction.
 
-    Settings (see the module docstring): ``min_conflict`` (0.3), ``cell`` (0.05),
+    Settings (see the module docstring): ``min_conflict`` (0.7), ``cell`` (0.05),
     ``min_projected`` (20), ``max_splits`` (64), ``max_depth`` (4), ``occlusion_margin`` (1.1).
     """
 
@@ -213,7 +213,7 @@ class ConflictScorer:
     def __init__(
         self,
         *,
-        min_conflict: float = 0.8,
+        min_conflict: float = 0.7,
         cell: float = 0.05,
         min_projected: int = 20,
         max_splits: int = 64,
@@ -408,8 +408,13 @@ class ConflictScorer:
         count_b = np.bincount(view.obs_point[seen == 2], minlength=len(view.xyz))
         unique = np.where(count_b == 0, 1, np.where(count_a == 0, 2, 0))  # 0: shared or unseen
         obs_unique = (unique[view.obs_point] == seen) & (seen > 0)
-        occupied = np.zeros(self._grids(view)[1], dtype=bool)
-        occupied[self._grids(view)[0][obs_unique]] = True
+        # A cell is the other side's own where most of what that image observes there is
+        # unique to its side: in a true overlap the cells hold points both sides observe.
+        own_cells, num_cells, _ = self._grids(view)
+        shared = (unique[view.obs_point] == 0) & (seen > 0)
+        occupied = np.bincount(own_cells[obs_unique], minlength=num_cells) > np.bincount(
+            own_cells[shared], minlength=num_cells
+        )
         across = np.flatnonzero(side[edges[:, 0]] * side[edges[:, 1]] == 2)
         if len(across) == 0:
             return 0.0, {}
