@@ -17,23 +17,31 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    ``1 / (n - 1)``: long tracks (the duplicated structure, seen by both copies) weigh little,
    the short tracks of the unique context much (Heinly §4.1 weighs by unique points too).
 2. **Candidate splits** (Heinly §4.2): the maximum spanning tree of that graph; removing one
-   tree edge splits the images in two groups. Only the ``max_splits`` weakest tree edges are
-   tried (the fold joins the two groups by few unique points).
+   of its ``max_splits`` weakest edges splits the images in two groups. Added to these: the
+   ``max_splits`` sweep cuts along the graph's spectral order (:func:`spectral_order`), the
+   balanced weak cuts a single tree edge misses when a group hangs on by several weak links.
 3. **Conflict of a split** (Heinly §4.3): a point is *unique to A* when only images of group A
    observe it. For every candidate pair (i in A, j in B), i's unique-to-A points are projected
-   into j (in front of it, inside it); the share that lands in a grid cell (``cell`` of the
-   image's longer side) where j observes a unique-to-B point is the pair's conflict (mean of
-   both directions, each needing ``min_projected`` points). The split's conflict is the mean
-   over its pairs.
+   into j; those inside j, in a grid cell (``cell`` of the image's longer side) where j
+   observes points, and not behind them (``occlusion_margin``) are *visible*. The share of
+   them that lands in a cell j *owns* — where j observes more points unique to B than points
+   both groups observe — is the conflict of that direction (at least ``min_projected``
+   visible unique points, else no verdict); the pair's conflict is the mean of its judged
+   directions, the split's the mean over its judged pairs. (Plain occupancy, "j observes some
+   unique-to-B point there", saturated on dense real images: the fountain control scored 0.92.)
 4. **Recursion**: the split with the largest conflict is taken when it reaches
    ``min_conflict``; each side is then searched again on its own, up to ``max_depth`` levels.
 5. **p(match)**: a candidate pair across a taken split gets ``p = 1 - u``, ``u`` the share of
    its inliers that the folded model fused into one 3D point (a pair the fold used). A pair
    across the split that the model did not use (a true pair at the seam of the fold, whose
    matches the fold could not explain) keeps a high p: it is what lets the re-mapping join the
-   two groups correctly. Every other pair gets p = 1, and so does every pair the scorer cannot
-   judge (an image not registered, or in another model): the scorer keeps what it cannot
-   judge, and ``details`` counts those pairs.
+   two groups correctly. (``pair_rule="conflict"``, p = 1 - the pair's own conflict, removed
+   the seam pairs too and left the turntable in two models.) Every other pair gets p = 1, and
+   so does every pair the scorer cannot judge (an image not registered, or in another model):
+   the scorer keeps what it cannot judge, and ``details`` counts those pairs.
+6. **Rounds**: the pairs below tau are set aside (DEGENERATE) in the private copy, which is
+   mapped again, up to ``max_rounds`` times, until a round removes nothing: a fold joined
+   through several groups comes apart one layer per round (duplicates seed 0 needed two).
 
 No dense image x image array: edges, tree and conflicts live on the candidate pairs.
 """
@@ -204,7 +212,9 @@ class ConflictScorer:
     """p(match) from conflicting observations between groups of a first reconstruction.
 
     Settings (see the module docstring): ``min_conflict`` (0.7), ``cell`` (0.05),
-    ``min_projected`` (20), ``max_splits`` (64), ``max_depth`` (4), ``occlusion_margin`` (1.1).
+    ``min_projected`` (20), ``max_splits`` (64), ``max_depth`` (4), ``occlusion_margin`` (1.1),
+    ``max_rounds`` (3); ``pair_rule`` ("used"; "conflict" is the measured alternative).
+    ``num_threads`` is pycolmap's for the mappings (-1: all cores).
     """
 
     name = "conflict"
@@ -223,12 +233,16 @@ class ConflictScorer:
         max_rounds: int = 3,
         num_threads: int = -1,
     ):
-        self.pair_rule = pair_rule
-        self.max_rounds = max_rounds
         if not 0.0 < min_conflict < 1.0:
             raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
         if not 0.0 < cell <= 1.0:
             raise ValueError(f"cell must be in (0, 1], got {cell}")
+        if pair_rule not in ("used", "conflict"):
+            raise ValueError(f"pair_rule must be 'used' or 'conflict', got {pair_rule!r}")
+        if max_rounds < 1:
+            raise ValueError(f"max_rounds must be >= 1, got {max_rounds}")
+        self.pair_rule = pair_rule
+        self.max_rounds = max_rounds
         self.min_conflict = min_conflict
         self.cell = cell
         self.min_projected = min_projected
