@@ -32,7 +32,7 @@ from xdg_filter.errors import XdgFilterError
 @click.option(
     "--known-answer",
     is_flag=True,
-    help="Filter with the renderer's ground truth instead of the geometric scorer.",
+    help="Filter with the renderer's ground truth instead of the weight-free scorer.",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the filter report as JSON on stdout.")
 @click.option("--quiet", "-q", is_flag=True, help="Only the verdict.")
@@ -41,8 +41,10 @@ def demo_command(folder, seed, scene_name, known_answer, as_json, quiet) -> None
 
     Plain mapping folds the scene (images of one building registered at the other's place);
     the weight-free geometric scorer (no weights, no images, no GPU) removes the doppelganger
-    pairs and the filtered database maps correctly. Exits 1 if the filter did not repair the
-    fold. About a minute on 2 CPU cores.
+    pairs and the filtered database maps correctly. --scene turntable, duplicates or symmetric
+    renders a tabletop object instead, filtered with the weight-free conflict scorer (it maps
+    once to judge; the duplicates stay folded on some seeds). Exits 1 if the filter did not
+    repair the fold. About a minute on 2 CPU cores (the tabletop scenes: two to three).
     """
     import tempfile
 

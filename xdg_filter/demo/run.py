@@ -14,6 +14,7 @@ from xdg_filter.demo.scene import SceneOptions
 from xdg_filter.pipeline import FilterOptions, run
 from xdg_filter.report import Report
 from xdg_filter.scorers import Scorer
+from xdg_filter.scorers.conflict import ConflictScorer
 from xdg_filter.scorers.file import FileScorer
 from xdg_filter.scorers.geometric import GeometricScorer
 
@@ -27,7 +28,9 @@ class DemoResult:
 
     @property
     def repaired(self) -> bool:
-        return self.unfiltered.folded and self.filtered.correct
+        """Folded before; after, one model with every camera in place (a fold taken apart
+        into separate models is not a repair)."""
+        return self.unfiltered.folded and self.filtered.correct and len(self.filtered.models) == 1
 
 
 def read_models(mapping) -> list[pycolmap.Reconstruction]:
@@ -47,8 +50,9 @@ def run_demo(
     """Build the scene in ``folder``, filter it with ``scorer``, map before and after.
 
     ``scene_name``: ``street`` (the default) or one of the tabletop kinds of
-    :mod:`xdg_filter.demo.objects`. ``scorer`` defaults to the weight-free geometric scorer,
-    which needs only the database; ``known_answer=True`` applies the renderer's ground truth
+    :mod:`xdg_filter.demo.objects`. ``scorer`` defaults to the weight-free geometric scorer on
+    the street (it needs only the database) and to the conflict scorer on the tabletop kinds
+    (it maps once to judge); ``known_answer=True`` applies the renderer's ground truth
     through a score file instead.
     """
     if scene_name != "street" and scene_name not in OBJECT_KINDS:
@@ -65,7 +69,8 @@ def run_demo(
         write_known_scores(scene, known)
         scorer = FileScorer([known], note="the generator's known answer, applied with --scores")
     elif scorer is None:
-        scorer = GeometricScorer()
+        # The weight-free scorer that repairs the kind (README, Scorers: the scene table).
+        scorer = GeometricScorer() if scene_name == "street" else ConflictScorer(num_threads=2)
     options = FilterOptions(
         database=scene.database_path,
         images=scene.image_path,
