@@ -57,85 +57,10 @@ import numpy as np
 
 from xdg_filter.colmap.database import ColmapDatabase
 from xdg_filter.scorers.base import PairScores, ScoringInputs
+from xdg_filter.scorers.model_view import ModelView, cell_index
+from xdg_filter.scorers.splits import maximum_spanning_tree, spectral_order, tree_side
 
 KEEP_THRESHOLD = 0.8  # the pipeline's default tau: a round sets aside what it would remove
-
-
-@dataclass
-class ModelView:
-    """One reconstruction reduced to arrays; image rows are 0..N-1 of ``image_ids``."""
-
-    image_ids: np.ndarray  # (N,) COLMAP image ids
-    cam_from_world: np.ndarray  # (N, 3, 4)
-    cameras: list  # pycolmap.Camera per row (img_from_cam)
-    sizes: np.ndarray  # (N, 2) width, height
-    obs_image: np.ndarray  # (O,) image row of every observation
-    obs_point: np.ndarray  # (O,) dense point index
-    obs_xy: np.ndarray  # (O, 2)
-    xyz: np.ndarray  # (P, 3)
-    keypoint_point: dict  # image row -> (num_keypoints,) dense point index or -1
-    starts: np.ndarray  # (N + 1,): image row k observes obs[starts[k]:starts[k + 1]]
-
-    @classmethod
-    def from_reconstruction(cls, rec) -> ModelView:
-        image_ids = np.array(sorted(rec.reg_image_ids()), dtype=np.int64)
-        row = {int(i): k for k, i in enumerate(image_ids.tolist())}
-        point_ids = np.array(sorted(rec.points3D), dtype=np.int64)
-        dense = {int(p): k for k, p in enumerate(point_ids.tolist())}
-        xyz = np.array([rec.points3D[int(p)].xyz for p in point_ids]).reshape(-1, 3)
-        obs_image, obs_point, obs_xy, keypoint_point = [], [], [], {}
-        cams, poses, sizes = [], [], []
-        for image_id in image_ids.tolist():
-            image = rec.images[image_id]
-            camera = rec.cameras[image.camera_id]
-            cams.append(camera)
-            sizes.append((camera.width, camera.height))
-            poses.append(image.cam_from_world().matrix())
-            idx = np.asarray(image.get_observation_point2D_idxs(), dtype=np.int64)
-            kp = np.full(len(image.points2D), -1, dtype=np.int64)
-            points2D = [image.points2D[int(k)] for k in idx]
-            ids = [dense[q.point3D_id] for q in points2D]
-            kp[idx] = ids
-            keypoint_point[row[image_id]] = kp
-            obs_image.append(np.full(len(idx), row[image_id], dtype=np.int64))
-            obs_point.append(np.asarray(ids, dtype=np.int64))
-            obs_xy.append(np.array([q.xy for q in points2D], dtype=np.float64).reshape(-1, 2))
-        return cls(
-            image_ids=image_ids,
-            cam_from_world=np.stack(poses),
-            cameras=cams,
-            sizes=np.array(sizes, dtype=np.float64),
-            obs_image=np.concatenate(obs_image),
-            obs_point=np.concatenate(obs_point),
-            obs_xy=np.concatenate(obs_xy).reshape(-1, 2),
-            xyz=xyz,
-            keypoint_point=keypoint_point,
-            starts=np.concatenate([[0], np.cumsum([len(o) for o in obs_point])]),
-        )
-
-    @property
-    def num_images(self) -> int:
-        return int(self.image_ids.size)
-
-    def observations(self, row: int) -> slice:
-        return slice(int(self.starts[row]), int(self.starts[row + 1]))
-
-    def project(self, row: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel positions and depths of ``points`` in image ``row``; NaN behind or outside."""
-        if len(points) == 0:
-            return np.zeros((0, 2)), np.zeros(0)
-        pose = self.cam_from_world[row]
-        cam = points @ pose[:, :3].T + pose[:, 3]
-        out = np.full((len(points), 2), np.nan)
-        front = cam[:, 2] > 1e-6
-        if front.any():
-            xy = np.asarray(self.cameras[row].img_from_cam(cam[front]), dtype=np.float64)
-            w, h = self.sizes[row]
-            inside = (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
-            keep = np.flatnonzero(front)[inside]
-            out[keep] = xy[inside]
-        depth = np.where(np.isfinite(out[:, 0]), cam[:, 2], np.nan)
-        return out, depth
 
 
 @dataclass(frozen=True)
@@ -145,67 +70,6 @@ class Split:
     conflict: float
     num_pairs: int
     pair_conflicts: dict  # edge index -> conflict of that pair under this split
-
-
-def maximum_spanning_tree(num_nodes: int, edges: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Kruskal: indices of the edges of a maximum spanning forest (union-find, no N x N)."""
-    parent = np.arange(num_nodes)
-
-    def find(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    chosen = []
-    for e in np.argsort(-weights, kind="stable"):
-        a, b = find(int(edges[e, 0])), find(int(edges[e, 1]))
-        if a != b:
-            parent[a] = b
-            chosen.append(int(e))
-    return np.array(chosen, dtype=np.int64)
-
-
-def spectral_order(num_nodes: int, edges: np.ndarray, weights: np.ndarray, iterations: int = 300):
-    """Nodes sorted by the second eigenvector of the normalised weighted adjacency.
-
-    Power iteration on ``(I + D^-1/2 W D^-1/2) / 2`` with the top eigenvector (``sqrt(d)``)
-    projected out; only the edge list is touched (no N x N array). Sweeping a cut along this
-    order gives the balanced weak cuts (spectral bisection, Shi & Malik 2000) that a single
-    spanning-tree edge can miss when a group is held to the rest by several weak links.
-    """
-    degree = np.bincount(edges[:, 0], weights, num_nodes) + np.bincount(
-        edges[:, 1], weights, num_nodes
-    )
-    scale = 1.0 / np.sqrt(np.maximum(degree, 1e-12))
-    top = np.sqrt(degree) / max(np.linalg.norm(np.sqrt(degree)), 1e-12)
-    w = weights * scale[edges[:, 0]] * scale[edges[:, 1]]
-    vector = np.random.default_rng(0).standard_normal(num_nodes)
-    for _ in range(iterations):
-        vector -= top * (top @ vector)
-        product = np.bincount(edges[:, 0], w * vector[edges[:, 1]], num_nodes)
-        product += np.bincount(edges[:, 1], w * vector[edges[:, 0]], num_nodes)
-        vector = 0.5 * (vector + product)
-        vector /= max(np.linalg.norm(vector), 1e-12)
-    return np.argsort(vector * scale, kind="stable")
-
-
-def tree_side(num_nodes: int, tree_edges: np.ndarray, cut: int) -> np.ndarray:
-    """Boolean mask of the nodes on the side of tree edge ``cut``'s first node."""
-    neighbours: list[list[int]] = [[] for _ in range(num_nodes)]
-    for k, (a, b) in enumerate(tree_edges.tolist()):
-        if k != cut:
-            neighbours[a].append(b)
-            neighbours[b].append(a)
-    side = np.zeros(num_nodes, dtype=bool)
-    stack = [int(tree_edges[cut, 0])]
-    side[stack[0]] = True
-    while stack:
-        for n in neighbours[stack.pop()]:
-            if not side[n]:
-                side[n] = True
-                stack.append(n)
-    return side
 
 
 class ConflictScorer:
@@ -499,10 +363,6 @@ class ConflictScorer:
         return self._cache[key]
 
 
-def cell_index(xy: np.ndarray, size: float, cells_w: int) -> np.ndarray:
-    return (xy[:, 1] // size).astype(np.int64) * cells_w + (xy[:, 0] // size).astype(np.int64)
-
-
 def reconstruct(database: Path, images: Path | None, output: Path, scorer: ConflictScorer):
     """pycolmap incremental mapping (seed 0) of ``database``: (models, seconds)."""
     import pycolmap
@@ -547,3 +407,13 @@ def first_reconstruction(database: Path, images: Path | None, num_threads: int =
         return reconstruct(
             copy, images, Path(scratch) / "sparse", ConflictScorer(num_threads=num_threads)
         )
+
+
+__all__ = [
+    "ConflictScorer",
+    "ModelView",
+    "first_reconstruction",
+    "maximum_spanning_tree",
+    "spectral_order",
+    "tree_side",
+]
