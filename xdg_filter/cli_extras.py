@@ -22,9 +22,17 @@ from xdg_filter.errors import XdgFilterError
     "--seed", type=int, default=0, show_default=True, help="Scene seed (textures, camera jitter)."
 )
 @click.option(
+    "--scene",
+    "scene_name",
+    type=click.Choice(("street", "turntable", "duplicates", "symmetric")),
+    default="street",
+    show_default=True,
+    help="street: two identical buildings; turntable, duplicates, symmetric: tabletop objects.",
+)
+@click.option(
     "--known-answer",
     is_flag=True,
-    help="Filter with the renderer's ground truth instead of the geometric scorer.",
+    help="Filter with the renderer's ground truth instead of the weight-free scorer.",
 )
 @click.option(
     "--report",
@@ -34,13 +42,15 @@ from xdg_filter.errors import XdgFilterError
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the filter report as JSON on stdout.")
 @click.option("--quiet", "-q", is_flag=True, help="Only the verdict.")
-def demo_command(folder, seed, known_answer, report_dir, as_json, quiet) -> None:
+def demo_command(folder, seed, scene_name, known_answer, report_dir, as_json, quiet) -> None:
     """Render a scene with two identical buildings, match it, filter it, map before and after.
 
     Plain mapping folds the scene (images of one building registered at the other's place);
     the weight-free geometric scorer (no weights, no images, no GPU) removes the doppelganger
-    pairs and the filtered database maps correctly. Exits 1 if the filter did not repair the
-    fold. About a minute on 2 CPU cores.
+    pairs and the filtered database maps correctly. --scene turntable, duplicates or symmetric
+    renders a tabletop object instead, filtered with the weight-free conflict scorer (it maps
+    once to judge; the duplicates stay folded on some seeds). Exits 1 if the filter did not
+    repair the fold. About a minute on 2 CPU cores (the tabletop scenes: two to three).
     """
     import tempfile
 
@@ -61,6 +71,7 @@ def demo_command(folder, seed, known_answer, report_dir, as_json, quiet) -> None
             result = run_demo(
                 where,
                 seed=seed,
+                scene_name=scene_name,
                 known_answer=known_answer,
                 progress=say,
                 show_progress=not quiet,

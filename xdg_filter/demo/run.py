@@ -9,10 +9,12 @@ import pycolmap
 
 from xdg_filter.demo.build import DemoScene, build_demo, write_known_scores
 from xdg_filter.demo.fold import FoldReport, fold_report
+from xdg_filter.demo.objects import OBJECT_KINDS, ObjectSceneOptions
 from xdg_filter.demo.scene import SceneOptions
 from xdg_filter.pipeline import FilterOptions, run
 from xdg_filter.report import Report
 from xdg_filter.scorers import Scorer
+from xdg_filter.scorers.conflict import ConflictScorer
 from xdg_filter.scorers.file import FileScorer
 from xdg_filter.scorers.geometric import GeometricScorer
 
@@ -26,7 +28,9 @@ class DemoResult:
 
     @property
     def repaired(self) -> bool:
-        return self.unfiltered.folded and self.filtered.correct
+        """Folded before; after, one model with every camera in place (a fold taken apart
+        into separate models is not a repair)."""
+        return self.unfiltered.folded and self.filtered.correct and len(self.filtered.models) == 1
 
 
 def read_models(mapping) -> list[pycolmap.Reconstruction]:
@@ -38,6 +42,7 @@ def run_demo(
     scorer: Scorer | None = None,
     *,
     seed: int = 0,
+    scene_name: str = "street",
     known_answer: bool = False,
     progress=lambda message: None,
     show_progress: bool = True,
@@ -45,18 +50,29 @@ def run_demo(
 ) -> DemoResult:
     """Build the scene in ``folder``, filter it with ``scorer``, map before and after.
 
-    ``scorer`` defaults to the weight-free geometric scorer, which needs only the database;
-    ``known_answer=True`` applies the renderer's ground truth through a score file instead.
+    ``scene_name``: ``street`` (the default) or one of the tabletop kinds of
+    :mod:`xdg_filter.demo.objects`. ``scorer`` defaults to the weight-free geometric scorer on
+    the street (it needs only the database) and to the conflict scorer on the tabletop kinds
+    (it maps once to judge); ``known_answer=True`` applies the renderer's ground truth
+    through a score file instead.
     ``report_dir``: write the HTML report there (:func:`xdg_filter.html_report.write_report`).
     """
-    progress(f"rendering the demo scene and matching it with pycolmap SIFT in {folder}")
-    scene = build_demo(folder, SceneOptions(seed=seed))
+    if scene_name != "street" and scene_name not in OBJECT_KINDS:
+        raise ValueError(f"unknown scene {scene_name!r}; choose street or one of {OBJECT_KINDS}")
+    progress(f"rendering the {scene_name} scene and matching it with pycolmap SIFT in {folder}")
+    options = (
+        SceneOptions(seed=seed)
+        if scene_name == "street"
+        else ObjectSceneOptions(kind=scene_name, seed=seed)
+    )
+    scene = build_demo(folder, options)
     if known_answer:
         known = folder / "known_scores.tsv"
         write_known_scores(scene, known)
         scorer = FileScorer([known], note="the generator's known answer, applied with --scores")
     elif scorer is None:
-        scorer = GeometricScorer()
+        # The weight-free scorer that repairs the kind (README, Scorers: the scene table).
+        scorer = GeometricScorer() if scene_name == "street" else ConflictScorer(num_threads=2)
     options = FilterOptions(
         database=scene.database_path,
         images=scene.image_path,
@@ -66,14 +82,10 @@ def run_demo(
         num_threads=2,
         seed=0,
         progress=show_progress,
-        run_info={"demo_seed": seed},
+        run_info={"demo_seed": seed, "demo_scene": scene_name},
+        report=report_dir,
     )
     report = run(options, scorer, progress=progress)
-    if report_dir is not None:
-        from xdg_filter.html_report import write_report
-
-        progress(f"writing the HTML report into {report_dir}")
-        write_report(report, scene.image_path, report_dir)
     return DemoResult(
         scene,
         report,

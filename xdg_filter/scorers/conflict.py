@@ -1,0 +1,419 @@
+"""The conflict scorer: map once, then look for groups of images that contradict each other.
+
+After Heinly, Dunn & Frahm, *Correcting for Duplicate Scene Structure in Sparse 3D
+Reconstruction* (ECCV 2014), §3-4. A folded model registers the images of one copy (group B)
+on top of the images of the other (group A): both see the duplicated structure, which the
+mapper fused, but each group also sees *unique* context (the table round the object, the wall
+round a building) that the other group never observes. Projected into the other group's images,
+A's unique points land where those images have features and unique points of their own: two
+different surfaces claim the same place. A true model has no such place: where two groups of
+its images overlap, they observe the same points.
+
+What it reads: the candidates' verified inliers, and one pycolmap incremental mapping of a
+*copy* of the database (the user's file is never opened for writing). Then, per model:
+
+1. **Camera graph** over the candidate pairs of registered images, each edge weighted by the
+   3D points the pair's inliers share in the model, a point seen by ``n`` images counting
+   ``1 / (n - 1)``: long tracks (the duplicated structure, seen by both copies) weigh little,
+   the short tracks of the unique context much (Heinly §4.1 weighs by unique points too).
+2. **Candidate splits** (Heinly §4.2): the maximum spanning tree of that graph; removing one
+   of its ``max_splits`` weakest edges splits the images in two groups. Added to these: the
+   ``max_splits`` sweep cuts along the graph's spectral order (:func:`spectral_order`), the
+   balanced weak cuts a single tree edge misses when a group hangs on by several weak links.
+3. **Conflict of a split** (Heinly §4.3): a point is *unique to A* when only images of group A
+   observe it. For every candidate pair (i in A, j in B), i's unique-to-A points are projected
+   into j; those inside j, in a grid cell (``cell`` of the image's longer side) where j
+   observes points, and not behind them (``occlusion_margin``) are *visible*. The share of
+   them that lands in a cell j *owns* — where j observes more points unique to B than points
+   both groups observe — is the conflict of that direction (at least ``min_projected``
+   visible unique points, else no verdict); the pair's conflict is the mean of its judged
+   directions, the split's the mean over its judged pairs. (Plain occupancy, "j observes some
+   unique-to-B point there", saturated on dense real images: the fountain control scored 0.92.)
+4. **Recursion**: the split with the largest conflict is taken when it reaches
+   ``min_conflict``; each side is then searched again on its own, up to ``max_depth`` levels.
+5. **p(match)**: a candidate pair across a taken split gets ``p = 1 - u``, ``u`` the share of
+   its inliers that the folded model fused into one 3D point (a pair the fold used). A pair
+   across the split that the model did not use (a true pair at the seam of the fold, whose
+   matches the fold could not explain) keeps a high p: it is what lets the re-mapping join the
+   two groups correctly. (``pair_rule="conflict"``, p = 1 - the pair's own conflict, removed
+   the seam pairs too and left the turntable in two models.) Every other pair gets p = 1, and
+   so does every pair the scorer cannot judge (an image not registered, or in another model):
+   the scorer keeps what it cannot judge, and ``details`` counts those pairs.
+6. **Rounds**: the pairs below tau are set aside (DEGENERATE) in the private copy, which is
+   mapped again, up to ``max_rounds`` times, until a round removes nothing: a fold joined
+   through several groups comes apart one layer per round (duplicates seed 0 needed two).
+
+No dense image x image array: edges, tree and conflicts live on the candidate pairs.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from xdg_filter.colmap.database import ColmapDatabase
+from xdg_filter.scorers.base import PairScores, ScoringInputs
+from xdg_filter.scorers.model_view import ModelView, cell_index
+from xdg_filter.scorers.splits import maximum_spanning_tree, spectral_order, tree_side
+
+KEEP_THRESHOLD = 0.8  # the pipeline's default tau: a round sets aside what it would remove
+
+
+@dataclass(frozen=True)
+class Split:
+    group: np.ndarray  # image rows of side A (the rest of the searched rows is side B)
+    other: np.ndarray
+    conflict: float
+    num_pairs: int
+    pair_conflicts: dict  # edge index -> conflict of that pair under this split
+
+
+class ConflictScorer:
+    """p(match) from conflicting observations between groups of a first reconstruction.
+
+    Settings (see the module docstring): ``min_conflict`` (0.7), ``cell`` (0.05),
+    ``min_projected`` (20), ``max_splits`` (64), ``max_depth`` (4), ``occlusion_margin`` (1.1),
+    ``max_rounds`` (3); ``pair_rule`` ("used"; "conflict" is the measured alternative).
+    ``num_threads`` is pycolmap's for the mappings (-1: all cores).
+    """
+
+    name = "conflict"
+    per_pair = False  # judges pairs from one reconstruction of the whole database
+
+    def __init__(
+        self,
+        *,
+        min_conflict: float = 0.7,
+        cell: float = 0.05,
+        min_projected: int = 20,
+        max_splits: int = 64,
+        max_depth: int = 4,
+        occlusion_margin: float = 1.1,
+        pair_rule: str = "used",
+        max_rounds: int = 3,
+        num_threads: int = -1,
+    ):
+        if not 0.0 < min_conflict < 1.0:
+            raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
+        if not 0.0 < cell <= 1.0:
+            raise ValueError(f"cell must be in (0, 1], got {cell}")
+        if pair_rule not in ("used", "conflict"):
+            raise ValueError(f"pair_rule must be 'used' or 'conflict', got {pair_rule!r}")
+        if max_rounds < 1:
+            raise ValueError(f"max_rounds must be >= 1, got {max_rounds}")
+        self.pair_rule = pair_rule
+        self.max_rounds = max_rounds
+        self.min_conflict = min_conflict
+        self.cell = cell
+        self.min_projected = min_projected
+        self.max_splits = max_splits
+        self.max_depth = max_depth
+        # A projected point deeper than this times the mean depth of what the image observes
+        # in that cell is hidden behind it (the far side of an object), not missing from it.
+        self.occlusion_margin = occlusion_margin
+        self.num_threads = num_threads
+        self.note = (
+            f"conflicting observations in one first reconstruction (Heinly et al. 2014): "
+            f"splits with conflict >= {min_conflict:g} are cut; pairs it cannot judge kept"
+        )
+        self.details: dict = {}
+
+    # -- the protocol -------------------------------------------------------------------------
+
+    def score(self, inputs: ScoringInputs) -> PairScores:
+        if not inputs.candidates:
+            return PairScores(p_match={})
+        start = time.perf_counter()
+        with ColmapDatabase.open(inputs.database, writable=False) as db:
+            inliers = {
+                row.pair_id: row.inlier_matches
+                for row in db.iter_two_view_geometries([c.pair_id for c in inputs.candidates])
+            }
+        pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
+        p, details = self.score_rounds(inputs.database, inputs.images, pairs, inliers)
+        details["seconds"] = round(time.perf_counter() - start, 3)
+        self.details = details
+        return PairScores(p_match=p)
+
+    # -- the method -----------------------------------------------------------------------------
+
+    def score_rounds(self, database: Path, images: Path | None, pairs, inliers, first=None):
+        """Map, score, set the removed pairs aside in a private copy, map again (step 6).
+
+        A fold that joins its copies through several groups is taken apart one layer per
+        round; the rounds stop when a round removes nothing (or after ``max_rounds``).
+        ``first``: the first round's (models, seconds) when already mapped (a sweep over
+        settings maps once).
+        """
+        p = {pid: 1.0 for pid, _, _ in pairs}
+        details: dict = {"rounds": [], "mapping_seconds": 0.0}
+        with tempfile.TemporaryDirectory(prefix="xdg-conflict-") as scratch:
+            copy = Path(scratch) / "database.db"
+            from xdg_filter.colmap.mapping import copy_database
+
+            copy_database(Path(database), copy)  # our sqlite connection is closed again here
+            for index in range(self.max_rounds):
+                if index == 0 and first is not None:
+                    models, seconds = first
+                else:
+                    models, seconds = reconstruct(copy, images, Path(scratch) / f"s{index}", self)
+                details["mapping_seconds"] += seconds
+                alive = [pair for pair in pairs if p[pair[0]] >= KEEP_THRESHOLD]
+                scores, found = self.score_models(models, alive, inliers)
+                newly = [pid for pid, v in scores.items() if v < KEEP_THRESHOLD]
+                for pid, v in scores.items():
+                    p[pid] = min(p[pid], v)
+                details["rounds"].append({**found, "removed": len(newly)})
+                if not newly:
+                    break
+                set_aside(copy, newly)
+        last = details["rounds"][0]
+        details["pairs_judged"] = last["pairs_judged"]
+        details["pairs_not_judged_kept"] = last["pairs_not_judged_kept"]
+        details["mapping_seconds"] = round(details["mapping_seconds"], 3)
+        return p, details
+
+    def score_models(self, models, pairs, inliers) -> tuple[dict[int, float], dict]:
+        """p(match) for ``pairs`` [(pair_id, image_id1, image_id2)] given pycolmap models (or
+        :class:`ModelView` s)."""
+        p = {pid: 1.0 for pid, _, _ in pairs}
+        judged, splits_taken = 0, []
+        for rec in models:
+            view = rec if isinstance(rec, ModelView) else ModelView.from_reconstruction(rec)
+            self._cache: dict = {}
+            row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
+            inside = [(pid, row[a], row[b]) for pid, a, b in pairs if a in row and b in row]
+            if not inside:
+                continue
+            judged += len(inside)
+            pair_ids = np.array([x[0] for x in inside], dtype=np.int64)
+            edges = np.array([(x[1], x[2]) for x in inside], dtype=np.int64).reshape(-1, 2)
+            used, weight = self.pair_usage(view, edges, [inliers.get(int(q)) for q in pair_ids])
+            for split in self.find_splits(view, edges, weight, np.arange(view.num_images), 0):
+                side = np.zeros(view.num_images, dtype=np.int8)
+                side[split.group], side[split.other] = 1, 2
+                across = side[edges[:, 0]] * side[edges[:, 1]] == 2
+                for k in np.flatnonzero(across):
+                    if self.pair_rule == "used":
+                        value = 1.0 - used[k]
+                    else:
+                        value = 1.0 - split.pair_conflicts.get(int(k), 0.0)
+                    p[int(pair_ids[k])] = min(p[int(pair_ids[k])], float(value))
+                splits_taken.append(
+                    {
+                        "images": [len(split.group), len(split.other)],
+                        "conflict": round(split.conflict, 3),
+                        "pairs_across": int(across.sum()),
+                    }
+                )
+        details = {
+            "models": len(models),
+            "pairs_judged": judged,
+            "pairs_not_judged_kept": len(pairs) - judged,
+            "splits": splits_taken,
+        }
+        return p, details
+
+    def pair_usage(self, view: ModelView, edges: np.ndarray, matches: list):
+        """Per pair: share of inliers fused into one 3D point, and the 1/(n-1) edge weight."""
+        track_length = np.bincount(view.obs_point, minlength=len(view.xyz)).astype(np.float64)
+        used = np.zeros(len(edges))
+        weight = np.zeros(len(edges))
+        for k, ((a, b), m) in enumerate(zip(edges.tolist(), matches, strict=True)):
+            if m is None or len(m) == 0:
+                continue
+            pa = view.keypoint_point[a][np.minimum(m[:, 0], len(view.keypoint_point[a]) - 1)]
+            pb = view.keypoint_point[b][np.minimum(m[:, 1], len(view.keypoint_point[b]) - 1)]
+            same = (pa >= 0) & (pa == pb)
+            used[k] = same.mean()
+            weight[k] = (1.0 / np.maximum(track_length[pa[same]] - 1, 1)).sum()
+        return used, weight
+
+    def find_splits(self, view, edges, weight, rows: np.ndarray, depth: int) -> list[Split]:
+        """The taken splits among image ``rows`` (recursive, see step 4)."""
+        if depth >= self.max_depth or len(rows) < 4:
+            return []
+        local = np.full(view.num_images, -1, dtype=np.int64)
+        local[rows] = np.arange(len(rows))
+        keep = (local[edges[:, 0]] >= 0) & (local[edges[:, 1]] >= 0) & (weight > 0)
+        sub_edges, sub_weight = local[edges[keep]], weight[keep]
+        tree = maximum_spanning_tree(len(rows), sub_edges, sub_weight)
+        if len(tree) == 0:
+            return []
+        tree_edges = sub_edges[tree]
+        # Candidate sides: the weakest tree edges' cuts (Heinly §4.2) and the sweep cuts of
+        # the spectral order; both sides must hold at least two images.
+        sides = [
+            tree_side(len(rows), tree_edges, cut)
+            for cut in np.argsort(sub_weight[tree], kind="stable")[: self.max_splits].tolist()
+        ]
+        order = spectral_order(len(rows), sub_edges, sub_weight)
+        for cut in np.linspace(2, len(rows) - 2, min(self.max_splits, len(rows) - 3)):
+            side = np.zeros(len(rows), dtype=bool)
+            side[order[: int(round(cut))]] = True
+            sides.append(side)
+        best: Split | None = None
+        for side in sides:
+            if side.sum() < 2 or (~side).sum() < 2:
+                continue
+            conflict, per_pair = self.split_conflict(view, edges, rows[side], rows[~side])
+            if per_pair and (best is None or conflict > best.conflict):
+                best = Split(rows[side], rows[~side], conflict, len(per_pair), per_pair)
+        if best is None or best.conflict < self.min_conflict:
+            return []
+        return [
+            best,
+            *self.find_splits(view, edges, weight, best.group, depth + 1),
+            *self.find_splits(view, edges, weight, best.other, depth + 1),
+        ]
+
+    def split_conflict(self, view: ModelView, edges, group, other) -> tuple[float, dict]:
+        """Mean conflict over the candidate pairs across (group, other), and each pair's.
+
+        A pair's conflict is the mean over its two directions that have at least
+        ``min_projected`` visible unique points (:meth:`direction_entries`); in one direction,
+        the share of i's visible points unique to i's side that land in a cell where j
+        observes points unique to j's side. Vectorised over all pairs of the split.
+        """
+        side = np.zeros(view.num_images, dtype=np.int8)
+        side[group], side[other] = 1, 2
+        seen = side[view.obs_image]
+        count_a = np.bincount(view.obs_point[seen == 1], minlength=len(view.xyz))
+        count_b = np.bincount(view.obs_point[seen == 2], minlength=len(view.xyz))
+        unique = np.where(count_b == 0, 1, np.where(count_a == 0, 2, 0))  # 0: shared or unseen
+        obs_unique = (unique[view.obs_point] == seen) & (seen > 0)
+        # A cell is the other side's own where most of what that image observes there is
+        # unique to its side: in a true overlap the cells hold points both sides observe.
+        own_cells, num_cells, _ = self._grids(view)
+        shared = (unique[view.obs_point] == 0) & (seen > 0)
+        occupied = np.bincount(own_cells[obs_unique], minlength=num_cells) > np.bincount(
+            own_cells[shared], minlength=num_cells
+        )
+        across = np.flatnonzero(side[edges[:, 0]] * side[edges[:, 1]] == 2)
+        if len(across) == 0:
+            return 0.0, {}
+        entries = [self.direction_entries(view, *edges[k]) for k in across.tolist()]
+        entries += [self.direction_entries(view, *edges[k][::-1]) for k in across.tolist()]
+        lengths = np.array([len(e[0]) for e in entries])
+        segment = np.repeat(np.arange(len(entries)), lengths)
+        obs = np.concatenate([e[0] for e in entries])
+        cells = np.concatenate([e[1] for e in entries])
+        mine = obs_unique[obs]
+        num_unique = np.bincount(segment, weights=mine, minlength=len(entries))
+        landed = np.bincount(segment, weights=mine & occupied[cells], minlength=len(entries))
+        judged = num_unique >= self.min_projected
+        share = np.where(judged, landed / np.maximum(num_unique, 1), 0.0)
+        both = judged.reshape(2, -1)
+        total = share.reshape(2, -1).sum(0)
+        values = {
+            int(k): float(total[n] / both[:, n].sum())
+            for n, k in enumerate(across.tolist())
+            if both[:, n].any()
+        }
+        return (float(np.mean(list(values.values()))) if values else 0.0), values
+
+    def _grids(self, view: ModelView) -> tuple[np.ndarray, int, np.ndarray]:
+        """Every observation's cell in its own image (global cell ids), the number of cells
+        of all images, and each image's first global cell id."""
+        if "grids" not in self._cache:
+            sizes = self.cell * view.sizes.max(1)
+            widths = (view.sizes[:, 0] // sizes).astype(np.int64) + 1
+            counts = ((view.sizes[:, 1] // sizes).astype(np.int64) + 1) * widths
+            offsets = np.concatenate([[0], np.cumsum(counts)])
+            rows = view.obs_image
+            own = (view.obs_xy[:, 1] // sizes[rows]).astype(np.int64) * widths[rows] + (
+                view.obs_xy[:, 0] // sizes[rows]
+            ).astype(np.int64)
+            self._cache["grids"] = (own + offsets[rows], int(offsets[-1]), offsets)
+        return self._cache["grids"]
+
+    def direction_entries(self, view: ModelView, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """i's observations whose points j could see (global observation ids), and the global
+        cells of j they fall in.
+
+        *Visible*: projected inside j, into a cell where j observes points, and not behind
+        them (depth at most ``occlusion_margin`` times their mean depth): a point on the far
+        side of an object is hidden, not missing. Independent of the split: computed once.
+        """
+        key = (int(i), int(j))
+        if key in self._cache:
+            return self._cache[key]
+        own_cells, _, offsets = self._grids(view)
+        theirs = view.observations(j)
+        their_cells = own_cells[theirs] - offsets[j]
+        num_cells = int(offsets[j + 1] - offsets[j])
+        _, their_depth = view.project(j, view.xyz[view.obs_point[theirs]])
+        count = np.bincount(their_cells, minlength=num_cells)
+        mean_depth = np.bincount(
+            their_cells, weights=np.nan_to_num(their_depth), minlength=num_cells
+        ) / np.maximum(count, 1)
+        xy, depth = view.project(j, view.xyz[view.obs_point[view.observations(i)]])
+        inside = np.flatnonzero(np.isfinite(xy[:, 0]))
+        size = self.cell * float(view.sizes[j].max())
+        cells = cell_index(xy[inside], size, int(view.sizes[j, 0] // size) + 1)
+        seen = (count[cells] > 0) & (depth[inside] <= self.occlusion_margin * mean_depth[cells])
+        self._cache[key] = (
+            (inside[seen] + view.starts[i]).astype(np.int32),  # int32: 1.3 M pairs x 2 at 10k
+            (cells[seen] + offsets[j]).astype(np.int32),
+        )
+        return self._cache[key]
+
+
+def reconstruct(database: Path, images: Path | None, output: Path, scorer: ConflictScorer):
+    """pycolmap incremental mapping (seed 0) of ``database``: (models, seconds)."""
+    import pycolmap
+
+    from xdg_filter.colmap.mapping import run_mapping
+
+    result = run_mapping(
+        database,
+        images,
+        output,
+        images_total=0,
+        num_threads=scorer.num_threads,
+        seed=0,
+        progress=False,
+    )
+    return [pycolmap.Reconstruction(str(m.path)) for m in result.models], result.seconds
+
+
+def set_aside(database: Path, pair_ids: list[int]) -> None:
+    """DEGENERATE with no inliers for ``pair_ids`` in our private copy, so the next mapping
+    ignores them (the same neutral edit as ``xdg_filter.demo.build.neutralise_pairs``; the
+    user's database is edited only by the pipeline)."""
+    import pycolmap
+
+    degenerate = pycolmap.TwoViewGeometry(config=pycolmap.TwoViewGeometryConfiguration.DEGENERATE)
+    with pycolmap.Database.open(str(database)) as db:
+        for pair_id in pair_ids:
+            db.update_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), degenerate)
+
+
+def first_reconstruction(database: Path, images: Path | None, num_threads: int = -1):
+    """One pycolmap incremental mapping of a copy of ``database``: (models, seconds).
+
+    The copy is made with SQLite's backup API and our connection is closed before pycolmap
+    opens the copy (notes §1.6); the user's file is only read.
+    """
+    from xdg_filter.colmap.mapping import copy_database
+
+    with tempfile.TemporaryDirectory(prefix="xdg-conflict-") as scratch:
+        copy = Path(scratch) / "database.db"
+        copy_database(Path(database), copy)
+        return reconstruct(
+            copy, images, Path(scratch) / "sparse", ConflictScorer(num_threads=num_threads)
+        )
+
+
+__all__ = [
+    "ConflictScorer",
+    "ModelView",
+    "first_reconstruction",
+    "maximum_spanning_tree",
+    "spectral_order",
+    "tree_side",
+]
