@@ -2,14 +2,10 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
-
-sys.path.insert(0, str(Path(__file__).parent))
-
-from synthetic import (  # noqa: E402
+from helpers.synthetic import (  # noqa: E402
     SyntheticDoppelgangers,
     build_synthetic_doppelgangers,
     known_answer_scores,
@@ -42,9 +38,7 @@ def demo_scene(tmp_path_factory):
 def small_weights(tmp_path_factory):
     """An XDG checkpoint of the DA3-Small config with random weights (seed 0)."""
     import torch
-
-    sys.path.insert(0, str(Path(__file__).parent / "model"))
-    from random_models import random_xdg
+    from helpers.random_models import random_xdg
 
     path = tmp_path_factory.mktemp("weights") / "small.pth"
     torch.save(random_xdg(0).state_dict(), path)

@@ -7,9 +7,9 @@ import os
 import sqlite3
 
 import pytest
-from clirun import xdg, xdg_json, xdg_process
 from colmap.test_database import hold_write_lock
-from synthetic import file_hash, known_answer_scores, row_hashes
+from helpers.clirun import xdg, xdg_json, xdg_process
+from helpers.synthetic import file_hash, known_answer_scores, row_hashes
 
 from xdg_filter.errors import ExitCode
 
@@ -300,7 +300,7 @@ def test_nothing_to_remove_writes_no_undo_run(synthetic, scores_file):
 
 
 def test_paths_with_spaces_and_non_ascii_work_end_to_end(tmp_path):
-    from synthetic import build_synthetic_doppelgangers
+    from helpers.synthetic import build_synthetic_doppelgangers
 
     scene = build_synthetic_doppelgangers(tmp_path / "my scans ü", name="data base ✓.db")
     scores = known_answer_scores(scene, tmp_path / "my scans ü" / "scores ü.tsv")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import shutil
 
 import pytest
-from clirun import xdg, xdg_json
-from synthetic import file_hash
+from helpers.clirun import xdg, xdg_json
+from helpers.synthetic import file_hash
 
 from xdg_filter.errors import ExitCode
 

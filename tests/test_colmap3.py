@@ -14,7 +14,7 @@ from pathlib import Path
 
 import cv2
 import pytest
-from clirun import xdg_json
+from helpers.clirun import xdg_json
 
 FOUNTAIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "fountain_p11" / "images"
 

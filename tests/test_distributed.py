@@ -10,8 +10,8 @@ import sys
 
 import numpy as np
 import pytest
-from clirun import xdg, xdg_json
-from synthetic import file_hash
+from helpers.clirun import xdg, xdg_json
+from helpers.synthetic import file_hash
 
 from xdg_filter.colmap.database import ColmapDatabase
 from xdg_filter.errors import ExitCode

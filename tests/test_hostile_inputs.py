@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from helpers.synthetic import build_synthetic_doppelgangers, known_answer_scores
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from synthetic import build_synthetic_doppelgangers, known_answer_scores
 
 from xdg_filter.cli import main
 from xdg_filter.colmap.edit import undo_log_path

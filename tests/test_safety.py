@@ -12,8 +12,13 @@ import sys
 import time
 
 import pytest
-from clirun import xdg, xdg_json, xdg_process
-from synthetic import build_synthetic_doppelgangers, file_hash, known_answer_scores, row_hashes
+from helpers.clirun import xdg, xdg_json, xdg_process
+from helpers.synthetic import (
+    build_synthetic_doppelgangers,
+    file_hash,
+    known_answer_scores,
+    row_hashes,
+)
 
 from xdg_filter.colmap.edit import undo_log_path
 from xdg_filter.errors import ExitCode

@@ -11,7 +11,7 @@ import sys
 import time
 
 import pytest
-from synthetic import row_hashes
+from helpers.synthetic import row_hashes
 
 from xdg_filter.colmap.edit import undo_log_path
 from xdg_filter.errors import ExitCode

@@ -163,7 +163,7 @@ def test_database_locked_by_another_process_is_refused(synthetic):
 
 @pytest.mark.parametrize("folder", ["with space", "ünïcødé ✓"])
 def test_paths_with_spaces_and_non_ascii_open(tmp_path, folder):
-    from synthetic import build_synthetic_doppelgangers
+    from helpers.synthetic import build_synthetic_doppelgangers
 
     scene = build_synthetic_doppelgangers(tmp_path / folder, name="my data base.db")
     with ColmapDatabase.open(scene.database, writable=True) as db:

@@ -6,8 +6,8 @@ import sqlite3
 
 import pycolmap
 import pytest
-from clirun import xdg, xdg_json, xdg_process
-from synthetic import file_hash, row_hashes
+from helpers.clirun import xdg, xdg_json, xdg_process
+from helpers.synthetic import file_hash, row_hashes
 
 from xdg_filter.colmap.database import ColmapDatabase
 from xdg_filter.colmap.edit import RemoveMode, apply_edit, undo_latest, undo_log_path

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from clirun import xdg_process
+from helpers.clirun import xdg_process
 
 
 @pytest.mark.slow

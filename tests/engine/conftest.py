@@ -2,17 +2,13 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers.random_models import random_xdg  # noqa: E402
 from PIL import Image
-
-# The model tests' builders (every weight random), shared rather than copied.
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "model"))
-from random_models import random_xdg  # noqa: E402
 
 from xdg_filter.model.xdg import XDGClassifier  # noqa: E402
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 from conftest import R
+from helpers.random_models import random_xdg
 from PIL import Image
-from random_models import random_xdg
 
 from xdg_filter.colmap.database import CandidatePair, image_pair_to_pair_id
 from xdg_filter.engine.score_store import ScoreStore, store_path_for

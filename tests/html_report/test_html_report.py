@@ -9,8 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from clirun import xdg
-from synthetic import file_hash, row_hashes
+from helpers.clirun import xdg
+from helpers.synthetic import file_hash, row_hashes
 
 from xdg_filter.colmap.database import ColmapDatabase
 from xdg_filter.colmap.mapping import copy_database

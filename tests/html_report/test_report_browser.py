@@ -6,7 +6,7 @@ from __future__ import annotations
 import shutil
 
 import pytest
-from browser import find_chromium, render
+from helpers.browser import find_chromium, render
 
 from xdg_filter.colmap.mapping import copy_database
 from xdg_filter.html_report import write_report

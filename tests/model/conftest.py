@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from random_models import random_xdg
+from helpers.random_models import random_xdg
 
 from xdg_filter.model.xdg import XDGClassifier
 

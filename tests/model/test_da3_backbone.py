@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from random_models import RESOLUTION, randomise_
+from helpers.random_models import RESOLUTION, randomise_
 
 from xdg_filter.model.da3 import DA3_CONFIGS, DA3Backbone, count_parameters
 

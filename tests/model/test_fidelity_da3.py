@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from random_models import randomise_
+from helpers.random_models import randomise_
 
 from xdg_filter.model.da3 import DA3Backbone
 from xdg_filter.model.weights import load_da3_backbone

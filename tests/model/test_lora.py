@@ -5,7 +5,7 @@ from __future__ import annotations
 import copy
 
 import torch
-from random_models import RESOLUTION
+from helpers.random_models import RESOLUTION
 from torch import nn
 
 from xdg_filter.model.da3 import DA3Backbone

@@ -8,7 +8,7 @@ import hashlib
 
 import pytest
 import torch
-from random_models import randomise_
+from helpers.random_models import randomise_
 
 from xdg_filter.errors import WeightsError
 from xdg_filter.model.da3 import DA3Backbone

@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
-from random_models import RESOLUTION
+from helpers.random_models import RESOLUTION
 
 from xdg_filter.model.precision import autocast_dtype, cpu_flags, cpu_has_native_bf16
 from xdg_filter.model.xdg import (

@@ -2,15 +2,9 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 import torch
-
-sys.path.insert(0, str(Path(__file__).parent))
-
-from demo_pairs import DemoPairs, render_demo_pairs  # noqa: E402
+from helpers.demo_pairs import DemoPairs, render_demo_pairs  # noqa: E402
 
 from xdg_filter.train import PairSource, read_sources  # noqa: E402
 

@@ -6,7 +6,7 @@ import json
 
 import pytest
 import torch
-from demo_pairs import tiny_recipe
+from helpers.demo_pairs import tiny_recipe
 
 from xdg_filter.model.da3 import DA3Backbone
 from xdg_filter.model.xdg import XDGClassifier

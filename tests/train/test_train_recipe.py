@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from demo_pairs import tiny_recipe
+from helpers.demo_pairs import tiny_recipe
 
 from xdg_filter.train.recipe import (
     Recipe,

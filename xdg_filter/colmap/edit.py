@@ -152,6 +152,15 @@ def apply_edit(
         log.detach()
 
 
+def neutralise_pairs(database: Path, pair_ids) -> EditResult | None:
+    """Tombstone ``pair_ids`` of the database at ``database`` (with an undo record), outside a
+    filter run: the demo's known answer and the conflict scorer's private copies use this."""
+    wanted = set(pair_ids)
+    with ColmapDatabase.open(database, writable=True) as db:
+        removed = [c for c in db.list_pairs(1).candidates if c.pair_id in wanted]
+        return apply_edit(db, removed, {c.pair_id: 0.0 for c in removed})
+
+
 def count_relisted(conn: sqlite3.Connection) -> int:
     """Pairs whose inlier count is no longer what the run listed and scored."""
     (count,) = conn.execute(
@@ -309,6 +318,7 @@ __all__ = [
     "UndoResult",
     "apply_edit",
     "lock_path",
+    "neutralise_pairs",
     "undo_command",
     "undo_latest",
     "undo_log_path",

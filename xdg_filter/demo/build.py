@@ -227,15 +227,11 @@ def build_demo(
 
 
 def neutralise_pairs(database_path: str | Path, pair_ids: list[int]) -> None:
-    """Set each pair's two-view geometry to DEGENERATE with no inliers (notes §1.5).
+    """Tombstone each pair, as a doppelganger filter does to the pairs it rejects (the
+    filter's own edit, :func:`xdg_filter.colmap.edit.neutralise_pairs`)."""
+    from xdg_filter.colmap.edit import neutralise_pairs as tombstone
 
-    This is what a doppelganger filter does to the pairs it rejects; unlike a deletion it
-    survives a later ``match_*`` run.
-    """
-    degenerate = pycolmap.TwoViewGeometry(config=pycolmap.TwoViewGeometryConfiguration.DEGENERATE)
-    with pycolmap.Database.open(database_path) as db:
-        for pair_id in pair_ids:
-            db.update_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), degenerate)
+    tombstone(Path(database_path), pair_ids)
 
 
 def run_mapping(

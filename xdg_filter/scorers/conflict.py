@@ -382,15 +382,11 @@ def reconstruct(database: Path, images: Path | None, output: Path, scorer: Confl
 
 
 def set_aside(database: Path, pair_ids: list[int]) -> None:
-    """DEGENERATE with no inliers for ``pair_ids`` in our private copy, so the next mapping
-    ignores them (the same neutral edit as ``xdg_filter.demo.build.neutralise_pairs``; the
-    user's database is edited only by the pipeline)."""
-    import pycolmap
+    """Tombstone ``pair_ids`` in our private copy, so the next mapping ignores them (the
+    filter's own edit; the user's database is edited only by the pipeline)."""
+    from xdg_filter.colmap.edit import neutralise_pairs
 
-    degenerate = pycolmap.TwoViewGeometry(config=pycolmap.TwoViewGeometryConfiguration.DEGENERATE)
-    with pycolmap.Database.open(str(database)) as db:
-        for pair_id in pair_ids:
-            db.update_two_view_geometry(*pycolmap.pair_id_to_image_pair(pair_id), degenerate)
+    neutralise_pairs(Path(database), pair_ids)
 
 
 def first_reconstruction(database: Path, images: Path | None, num_threads: int = -1):

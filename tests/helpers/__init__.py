@@ -1,0 +1,1 @@
+"""Helpers the tests share: real databases, real processes, a real browser, random models."""
