@@ -234,6 +234,7 @@ def run_mapping(
     num_threads: int = -1,
     seed: int = 0,
     min_num_matches: int = 15,
+    min_model_size: int = 10,  # pycolmap's default; the demo keeps smaller models
     verbose: bool = False,
     progress: bool = True,
     overwrite: bool = False,
@@ -257,6 +258,7 @@ def run_mapping(
             num_threads=num_threads,
             seed=seed,
             min_num_matches=min_num_matches,
+            min_model_size=min_model_size,
             verbose=verbose,
             progress=progress,
             images_total=images_total,
@@ -276,6 +278,7 @@ def map_into(
     num_threads: int,
     seed: int,
     min_num_matches: int,
+    min_model_size: int,
     verbose: bool,
     progress: bool,
 ) -> MappingResult:
@@ -291,6 +294,7 @@ def map_into(
                     num_threads=num_threads,
                     random_seed=seed,
                     min_num_matches=min_num_matches,
+                    min_model_size=min_model_size,
                     extract_colors=images is not None,
                 )
                 with tqdm(

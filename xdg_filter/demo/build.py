@@ -237,14 +237,21 @@ def neutralise_pairs(database_path: str | Path, pair_ids: list[int]) -> None:
 def run_mapping(
     database_path: str | Path, image_path: str | Path, output_path: str | Path
 ) -> dict[int, pycolmap.Reconstruction]:
-    """Plain pycolmap incremental mapping with the demo's fixed seed, quietly."""
-    options = pycolmap.IncrementalPipelineOptions(
-        num_threads=2, min_model_size=3, extract_colors=False, random_seed=0
+    """Plain incremental mapping (the filter's own, :func:`xdg_filter.colmap.mapping.run_mapping`)
+    with the demo's fixed seed, models of three images kept; ``image_path`` is not read."""
+    from xdg_filter.colmap.mapping import run_mapping as map_database
+
+    result = map_database(
+        Path(database_path),
+        None,
+        Path(output_path),
+        images_total=0,
+        num_threads=2,
+        seed=0,
+        min_model_size=3,
+        progress=False,
     )
-    with quiet_colmap():
-        return pycolmap.incremental_mapping(
-            str(database_path), str(image_path), str(output_path), options=options
-        )
+    return {k: pycolmap.Reconstruction(str(m.path)) for k, m in enumerate(result.models)}
 
 
 def write_known_scores(demo: DemoScene, path: str | Path) -> None:
