@@ -7,13 +7,14 @@ parses options or prints; the CLI does that.
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 from xdg_filter.colmap.database import ColmapDatabase
-from xdg_filter.colmap.edit import EditInterrupted, EditResult, undo_command, undo_latest
+from xdg_filter.colmap.edit import EditInterrupted, EditResult, interrupted_edit, undo_latest
 from xdg_filter.colmap.mapping import copy_database
 from xdg_filter.defaults import DEFAULT_LOCK_TIMEOUT
 from xdg_filter.errors import Interrupted, ScoresError
@@ -139,11 +140,7 @@ def write_html_report(report: Report, images: Path | None, folder: Path) -> None
 
 def interrupted_message(options: FilterOptions, edit: EditResult | None) -> str:
     if edit is not None:
-        return (
-            f"interrupted after the edit committed: {edit.pairs} pair(s) removed from "
-            f"{options.database} as run {edit.run_id}; undo with: "
-            f"{undo_command(options.database)}"
-        )
+        return str(interrupted_edit(options.database, edit))
     if options.dry_run:
         return "interrupted: a dry run, nothing was changed"
     return "interrupted before the edit: the database is unchanged"
@@ -158,7 +155,7 @@ def score_read_only(options: FilterOptions, scorer: ScorerOrFactory):
     Returns (scorer name, listing, image_names, scores). For --sweep, --shard and the
     torchrun ranks other than 0, which never edit.
     """
-    read_only = FilterOptions(**{**options.__dict__, "dry_run": True})
+    read_only = dataclasses.replace(options, dry_run=True)
     listed = list_candidates(read_only)
     scored = score(read_only, scorer, listed, complete=False)
     return scored.scorer, listed.listing, listed.image_names, scored.scores

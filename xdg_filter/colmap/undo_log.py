@@ -33,7 +33,7 @@ from collections.abc import Iterable, Sequence
 from enum import Enum
 from pathlib import Path
 
-from xdg_filter.colmap.database import CONFIG_DEGENERATE, ColmapDatabase
+from xdg_filter.colmap.database import CONFIG_DEGENERATE, MAX_IMAGE_ID, ColmapDatabase
 from xdg_filter.colmap.sqlite_files import is_read_only
 from xdg_filter.errors import DiskFull, UndoError
 
@@ -373,7 +373,7 @@ class UndoLog:
             "WHERE run_id = ? AND rows > 0",
             (run_id,),
         ):
-            image1, image2 = divmod(pair_id, 2147483647)
+            image1, image2 = divmod(pair_id, MAX_IMAGE_ID)
             if not isinstance(data, bytes) or len(data) != n * cols * 4 or cols != 2:
                 raise self.foreign(f"its saved row of pair {pair_id} is corrupt")
             inliers = np.frombuffer(data, np.uint32).reshape(n, 2)
