@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import sqlite3
+from pathlib import Path
 
 import pytest
 from helpers.clirun import xdg_process
@@ -33,5 +35,30 @@ def test_demo_with_the_known_answer_uses_the_renderers_ground_truth(tmp_path):
     report = json.loads(result.stdout)
     assert report["scorer"] == "file"
     assert "the generator's known answer" in result.stderr  # the summary names the source
-    assert report["pairs"]["removed"] == 101  # every doppelganger pair of seed 0, nothing else
+    # Every doppelganger pair that COLMAP verified is removed, and nothing else. Which pairs pass
+    # verification depends on SIFT and RANSAC on the machine at hand, so the count is read from
+    # the scene's own known answer and database, never written here as a number.
+    doppelgangers = _known_doppelgangers(tmp_path / "demo" / "known_scores.tsv")
+    removed = {frozenset((r["image1"], r["image2"])) for r in report["removed"]}
+    assert removed and removed <= doppelgangers
+    still_verified = _verified_pairs(tmp_path / "demo" / "database.db", report["min_inliers"])
+    assert not still_verified & doppelgangers
     assert "demo: repaired" in result.stderr
+
+
+def _known_doppelgangers(scores: Path) -> set[frozenset[str]]:
+    rows = [line.split("\t") for line in scores.read_text().splitlines()[1:]]
+    return {frozenset((a, b)) for a, b, p in rows if float(p) == 0.0}
+
+
+def _verified_pairs(database: Path, min_inliers: int) -> set[frozenset[str]]:
+    with sqlite3.connect(f"file:{database}?mode=ro", uri=True) as db:
+        names = dict(db.execute("SELECT image_id, name FROM images"))
+        pair_ids = [
+            pair_id
+            for (pair_id,) in db.execute(
+                "SELECT pair_id FROM two_view_geometries WHERE rows >= ?", (min_inliers,)
+            )
+        ]
+    # COLMAP's pair_id: image_id1 * 2147483647 + image_id2 with image_id1 < image_id2.
+    return {frozenset((names[k // 2147483647], names[k % 2147483647])) for k in pair_ids}
