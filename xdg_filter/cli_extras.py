@@ -46,11 +46,11 @@ def demo_command(folder, seed, scene_name, known_answer, report_dir, as_json, qu
     """Render a scene with two identical buildings, match it, filter it, map before and after.
 
     Plain mapping folds the scene (images of one building registered at the other's place);
-    the weight-free geometric scorer (no weights, no images, no GPU) removes the doppelganger
-    pairs and the filtered database maps correctly. --scene turntable, duplicates or symmetric
-    renders a tabletop object instead, filtered with the weight-free conflict scorer (it maps
-    once to judge; the duplicates stay folded on some seeds). Exits 1 if the filter did not
-    repair the fold. About a minute on 2 CPU cores (the tabletop scenes: two to three).
+    the weight-free default of --scorer auto (the conflict scorer: no weights, no GPU; it maps
+    a private copy to judge) removes the doppelganger pairs and the filtered database maps
+    correctly. --scene turntable, duplicates or symmetric renders a tabletop object instead
+    (the duplicates stay folded on some seeds). Exits 1 if the filter did not repair the fold.
+    About a minute on 2 CPU cores (the tabletop scenes: two to three).
     """
     import tempfile
 

@@ -12,7 +12,12 @@ from pathlib import Path
 
 import click
 
-from xdg_filter.defaults import DEFAULT_MIN_INLIERS, DEFAULT_RESOLUTION, DEFAULT_THRESHOLD
+from xdg_filter.defaults import (
+    CONFLICT_MAX_IMAGES,
+    DEFAULT_MIN_INLIERS,
+    DEFAULT_RESOLUTION,
+    DEFAULT_THRESHOLD,
+)
 from xdg_filter.scorers import SCORER_NAMES
 
 PATH = click.Path(path_type=Path)
@@ -35,7 +40,11 @@ scorer_option = shared(
     type=click.Choice(SCORER_NAMES),
     default="auto",
     show_default=True,
-    help="auto: --scores files when given, else XDG when its weights are found, else the weight-free geometric scorer (reads only the database).",
+    help="auto: --scores files when given, else XDG when its weights are found, else the "
+    "weight-free conflict scorer (maps a private copy of the database one to three times and "
+    "cuts groups of images that contradict each other), or past "
+    f"{CONFLICT_MAX_IMAGES} images the geometric one. geometric: the match graph only, no "
+    "mapping. conflict: always maps. file: reads --scores.",
 )
 threshold_option = shared(
     "--threshold",

@@ -14,3 +14,9 @@ def score_store_path(database: str | Path) -> Path:
     """Where the XDG scorer keeps its resumable scores by default: beside the database."""
     database = Path(database)
     return database.with_name(database.name + ".xdg-scores.sqlite")
+
+
+# The weight-free default maps the database once to judge it (the conflict scorer); above this
+# many images in the candidate pairs that first mapping costs hours on a CPU, so ``--scorer auto``
+# takes the geometric scorer (graph only) and says so; ``--scorer conflict`` forces the mapping.
+CONFLICT_MAX_IMAGES = 1000

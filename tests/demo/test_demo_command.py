@@ -15,7 +15,7 @@ def test_demo_command_folds_without_filtering_and_repairs_with_it(tmp_path):
     result = xdg_process("demo", "--folder", tmp_path / "demo", "--json", timeout=600)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
-    assert report["scorer"] == "geometric"  # the weight-free default, not the known answer
+    assert report["scorer"] == "conflict"  # the weight-free default, not the known answer
     assert report["pairs"]["removed"] > 0
     assert [m["registered"] for m in report["mapping"]["models"]] == [24]
     assert "unfiltered mapping: FOLDED" in result.stderr

@@ -14,9 +14,8 @@ from xdg_filter.demo.scene import SceneOptions
 from xdg_filter.pipeline import FilterOptions, run
 from xdg_filter.report import Report
 from xdg_filter.scorers import Scorer
-from xdg_filter.scorers.conflict import ConflictScorer
 from xdg_filter.scorers.file import FileScorer
-from xdg_filter.scorers.geometric import GeometricScorer
+from xdg_filter.scorers.weight_free import WeightFreeScorer
 
 
 @dataclass
@@ -51,9 +50,9 @@ def run_demo(
     """Build the scene in ``folder``, filter it with ``scorer``, map before and after.
 
     ``scene_name``: ``street`` (the default) or one of the tabletop kinds of
-    :mod:`xdg_filter.demo.objects`. ``scorer`` defaults to the weight-free geometric scorer on
-    the street (it needs only the database) and to the conflict scorer on the tabletop kinds
-    (it maps once to judge); ``known_answer=True`` applies the renderer's ground truth
+    :mod:`xdg_filter.demo.objects`. ``scorer`` defaults to the weight-free default of
+    ``--scorer auto`` (the conflict scorer at these sizes); ``known_answer=True`` applies the
+    renderer's ground truth
     through a score file instead.
     ``report_dir``: write the HTML report there (:func:`xdg_filter.html_report.write_report`).
     """
@@ -71,8 +70,8 @@ def run_demo(
         write_known_scores(scene, known)
         scorer = FileScorer([known], note="the generator's known answer, applied with --scores")
     elif scorer is None:
-        # The weight-free scorer that repairs the kind (README, Scorers: the scene table).
-        scorer = GeometricScorer() if scene_name == "street" else ConflictScorer(num_threads=2)
+        # The weight-free default, as `xdg-filter DB` without weights runs it.
+        scorer = WeightFreeScorer(num_threads=2)
     options = FilterOptions(
         database=scene.database_path,
         images=scene.image_path,

@@ -35,7 +35,8 @@ class ScorerOptions:
 
 def make_scorer(name: str, options: ScorerOptions) -> Scorer:
     """``auto``: the score files when given, else XDG when its weights are found, else the
-    weight-free geometric scorer."""
+    weight-free default (:class:`~xdg_filter.scorers.weight_free.WeightFreeScorer`: the
+    conflict scorer, the geometric scorer past ``CONFLICT_MAX_IMAGES`` images)."""
     if name not in SCORER_NAMES:
         raise ScoresError(f"unknown scorer {name!r}; choose one of {', '.join(SCORER_NAMES)}")
     if name == "file" or (name == "auto" and options.scores):
@@ -46,13 +47,14 @@ def make_scorer(name: str, options: ScorerOptions) -> Scorer:
         from xdg_filter.scorers.conflict import ConflictScorer
 
         return ConflictScorer()
-    if name == "geometric" or (name == "auto" and not xdg_weights_found(options)):
+    if name == "geometric":
         from xdg_filter.scorers.geometric import GeometricScorer
 
-        scorer = GeometricScorer()
-        if name == "auto":
-            scorer.note = f"no XDG weights found (see `xdg-filter weights`); {scorer.note}"
-        return scorer
+        return GeometricScorer()
+    if name == "auto" and not xdg_weights_found(options):
+        from xdg_filter.scorers.weight_free import WeightFreeScorer
+
+        return WeightFreeScorer()
     from xdg_filter.scorers.xdg import XDGScorer  # torch: imported only when needed
 
     return XDGScorer.from_options(options, required=True)

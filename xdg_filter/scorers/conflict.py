@@ -94,6 +94,7 @@ class ConflictScorer:
         max_depth: int = 4,
         occlusion_margin: float = 1.1,
         pair_rule: str = "used",
+        split_measure: str = "pooled",
         max_rounds: int = 3,
         num_threads: int = -1,
     ):
@@ -103,9 +104,12 @@ class ConflictScorer:
             raise ValueError(f"cell must be in (0, 1], got {cell}")
         if pair_rule not in ("used", "conflict"):
             raise ValueError(f"pair_rule must be 'used' or 'conflict', got {pair_rule!r}")
+        if split_measure not in ("pooled", "mean"):
+            raise ValueError(f"split_measure must be 'pooled' or 'mean', got {split_measure!r}")
         if max_rounds < 1:
             raise ValueError(f"max_rounds must be >= 1, got {max_rounds}")
         self.pair_rule = pair_rule
+        self.split_measure = split_measure
         self.max_rounds = max_rounds
         self.min_conflict = min_conflict
         self.cell = cell
@@ -314,7 +318,14 @@ class ConflictScorer:
             for n, k in enumerate(across.tolist())
             if both[:, n].any()
         }
-        return (float(np.mean(list(values.values()))) if values else 0.0), values
+        if not values:
+            return 0.0, values
+        if self.split_measure == "mean":
+            return float(np.mean(list(values.values()))), values
+        # Pooled over the judged directions: a direction weighs by its visible unique points,
+        # so the few-point pairs at the seam of a fold (where the two groups barely overlap
+        # in the model) cannot pull down the verdict that the well-overlapping pairs give.
+        return float(landed[judged].sum() / num_unique[judged].sum()), values
 
     def _grids(self, view: ModelView) -> tuple[np.ndarray, int, np.ndarray]:
         """Every observation's cell in its own image (global cell ids), the number of cells
