@@ -1,4 +1,4 @@
-"""The weight-free scorer on the real development photos of ../shared/data (skipped without it).
+"""The weight-free scorers on the real development photos of ../shared/data (skipped without it).
 
 SIFT extraction and matching are cached in ~/.cache/xdg-filter/eval/ (the evaluation program's
 cache), so only a fresh machine pays for them (a few minutes on 2 cores).
@@ -30,10 +30,10 @@ def program():
     return module
 
 
-def evaluate(program, name: str, tmp_path) -> dict[str, dict]:
+def evaluate(program, name: str, tmp_path, scorers=("geometric",)) -> dict[str, dict]:
     scene = scene_or_skip(name)
     database = program.cached_database(scene, program.DEFAULT_CACHE, 1600, 8192)
-    rows = program.evaluate_scene(scene, database, tmp_path, threshold=None)
+    rows = program.evaluate_scene(scene, database, tmp_path, threshold=None, scorers=scorers)
     return {row["run"]: row for row in rows}
 
 
@@ -48,7 +48,8 @@ def test_the_street_folds_unfiltered_and_the_geometric_scorer_unfolds_it(program
 
 @pytest.mark.slow
 def test_the_fountain_control_loses_no_image_and_no_accuracy(program, tmp_path):
-    rows = evaluate(program, "fountain_p11", tmp_path)
-    assert rows["geometric"]["registered"] == rows["unfiltered"]["registered"] == "11"
-    for t in ("3", "5", "10", "30"):
-        assert float(rows["geometric"][f"AUC@{t}"]) >= float(rows["unfiltered"][f"AUC@{t}"]) - 1.0
+    rows = evaluate(program, "fountain_p11", tmp_path, scorers=("geometric", "conflict"))
+    for scorer in ("geometric", "conflict"):  # both weight-free scorers leave a control alone
+        assert rows[scorer]["registered"] == rows["unfiltered"]["registered"] == "11"
+        for t in ("3", "5", "10", "30"):
+            assert float(rows[scorer][f"AUC@{t}"]) >= float(rows["unfiltered"][f"AUC@{t}"]) - 1.0

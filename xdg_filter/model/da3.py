@@ -63,11 +63,21 @@ class RotaryPositionEmbedding2D(nn.Module):
 
     Each half uses rotate-half 1D RoPE (``cat(-x2, x1)``). Angles are computed in fp32, cast to
     the token dtype, and only then passed to cos/sin, exactly as the official module does.
+
+    Computed as ``x * cos + swap(x) * signed_sin`` over the whole head at once: ``swap`` flips
+    the two quarters of each half, and ``signed_sin`` carries the rotation's minus sign, so the
+    result is bit for bit the official ``cat``-of-halves form (negation and a product's sign
+    are exact) in three elementwise kernels and one copy instead of about fifteen. The gathered
+    tables depend only on the positions, the head size and the dtype: they are kept for the
+    last few position sets (every block of a forward shares two of them).
     """
+
+    _kept = 8  # position sets kept: local and global for a few grids
 
     def __init__(self, frequency: float = 100.0):
         super().__init__()
         self.frequency = frequency
+        self._gathered: dict = {}
 
     def _tables(self, dim: int, max_position: int, like: Tensor) -> tuple[Tensor, Tensor]:
         exponents = torch.arange(0, dim, 2, device=like.device).float() / dim
@@ -77,21 +87,29 @@ class RotaryPositionEmbedding2D(nn.Module):
         angles = torch.cat((angles, angles), dim=-1)
         return angles.cos().to(like.dtype), angles.sin().to(like.dtype)
 
-    @staticmethod
-    def _rotate(tokens: Tensor, positions: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-        cos = F.embedding(positions, cos)[:, None]
-        sin = F.embedding(positions, sin)[:, None]
-        half = tokens.shape[-1] // 2
-        rotated = torch.cat((-tokens[..., half:], tokens[..., :half]), dim=-1)
-        return tokens * cos + rotated * sin
+    def _head_tables(self, positions: Tensor, head_dim: int, like: Tensor):
+        """cos and signed sin over a whole head, (B or 1, 1, N, head_dim), for ``positions``."""
+        key = (positions.cpu().numpy().tobytes(), tuple(positions.shape), head_dim, like.dtype)
+        key += (like.device,)
+        if key not in self._gathered:
+            half = head_dim // 2
+            cos, sin = self._tables(half, int(positions.max()) + 1, like)
+            sign = torch.ones(half, dtype=like.dtype, device=like.device)
+            sign[: half // 2] = -1
+            rows, cols = positions[..., 0], positions[..., 1]
+            full_cos = torch.cat((F.embedding(rows, cos), F.embedding(cols, cos)), dim=-1)
+            full_sin = torch.cat((F.embedding(rows, sin) * sign, F.embedding(cols, sin) * sign), -1)
+            if len(self._gathered) >= self._kept:
+                self._gathered.pop(next(iter(self._gathered)))
+            self._gathered[key] = (full_cos[:, None], full_sin[:, None])
+        return self._gathered[key]
 
     def forward(self, tokens: Tensor, positions: Tensor) -> Tensor:
         """tokens (B, heads, N, head_dim), positions (B or 1, N, 2) integer (y, x)."""
-        cos, sin = self._tables(tokens.shape[-1] // 2, int(positions.max()) + 1, tokens)
-        rows, cols = tokens.chunk(2, dim=-1)
-        rows = self._rotate(rows, positions[..., 0], cos, sin)
-        cols = self._rotate(cols, positions[..., 1], cos, sin)
-        return torch.cat((rows, cols), dim=-1)
+        cos, signed_sin = self._head_tables(positions, tokens.shape[-1], tokens)
+        quarter = tokens.shape[-1] // 4
+        swapped = tokens.unflatten(-1, (2, 2, quarter)).flip(-2).flatten(-3)
+        return tokens * cos + swapped * signed_sin
 
 
 class Attention(nn.Module):
