@@ -14,7 +14,9 @@ Then, per config@resolution, on one pair graph:
 (b) the engine (``xdg_filter.engine.PairEngine``) in each ``--dtypes``: prefix cache, merged
     LoRA, batched both-order passes, thread-pool decoding, its construction (copy, merge, cast)
     included in its time; with ``--compile`` the reduced precisions also through
-    ``torch.compile`` (its warm-up printed, not timed).
+    ``torch.compile``. Each engine runs the graph twice, a fresh engine each time: the first
+    run makes the kernels of its shapes (oneDNN's per-shape bf16 kernels, inductor's compile)
+    and is printed apart; the table gives the second, a long run's steady ms/pair.
 
 The pair graph: ``--images`` images on a ring, each paired with its ``--degree`` nearest, in a
 shuffled database order; images are random 640 x 480 JPEGs on disk; the model is XDG with every
@@ -276,7 +278,7 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             folder = Path(tmp)
             write_images(folder, images)
-            warm = ring_graph(3, 2)[:1]  # first-call overheads (allocator, kernels) off the clock
+            warm = ring_graph(3, 2)[:1]  # the naive path's first-call overheads off the clock
             results = {}
             if sample:
                 naive(model, folder, warm, resolution)
@@ -284,13 +286,18 @@ def main() -> None:
                 results["naive fp32"] = (p, seconds / len(sample), mem, "fp32", len(sample))
             for dtype, compiled in runs:
                 label = f"engine {dtype}" + (" compiled" if compiled else "")
+                # First over the same graph, so that the timed run meets kernels already
+                # made for its shapes (oneDNN makes a bf16/AMX kernel per GEMM shape on first
+                # use, inductor compiles): the table gives a long run's steady ms/pair, the
+                # line printed here what a first batch of new shapes costs on top.
                 start = time.perf_counter()
-                engine(model, folder, warm, resolution, args, dtype, compiled)
-                if compiled:
-                    print(f"{spec}: {label} warm-up {time.perf_counter() - start:.0f} s")
+                engine(model, folder, pairs, resolution, args, dtype, compiled)
+                first = time.perf_counter() - start
                 (p, run), seconds, mem = timed(
                     device, engine, model, folder, pairs, resolution, args, dtype, compiled
                 )
+                print(f"{spec}: {label}: first run {first:.1f} s, then {seconds:.1f} s "
+                      f"({len(pairs)} pairs, a fresh engine each time)", flush=True)  # fmt: skip
                 results[label] = (p, seconds / len(pairs), mem, dtype, len(pairs))
         reference = results.get("engine fp32", results.get("naive fp32"))[0]
         naive_per = results["naive fp32"][1] if "naive fp32" in results else None

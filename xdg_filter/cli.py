@@ -26,7 +26,7 @@ from xdg_filter.cli_report import report_command
 from xdg_filter.cli_train import train
 from xdg_filter.colmap.edit import RemoveMode
 from xdg_filter.colmap.mapping import MAPPERS
-from xdg_filter.defaults import DEFAULT_LOCK_TIMEOUT, DEFAULT_THRESHOLD
+from xdg_filter.defaults import COMPILE_MIN_PAIRS, DEFAULT_LOCK_TIMEOUT, DEFAULT_THRESHOLD
 from xdg_filter.distributed import DistributedScorer, Worker
 from xdg_filter.errors import Interrupted, MappingError, XdgFilterError, exit_code_table
 from xdg_filter.evaluate.sweep import format_sweep_table
@@ -201,9 +201,10 @@ def main() -> None:
     help="XDG: where the resumable score store lives (default: beside the database). An interrupted run resumes from it; a changed image or model invalidates exactly its entries.",
 )
 @click.option(
-    "--compile",
-    is_flag=True,
-    help="XDG: torch.compile the pair pass (slower start, faster steady state).",
+    "--compile/--no-compile",
+    default=None,
+    help="XDG: torch.compile the pair pass (about half a minute to compile, then faster per pair). Default: compile in bf16 on the CPU for runs of at least "
+    f"{COMPILE_MIN_PAIRS} pairs when a C++ compiler is found; falls back to eager with a warning if compiling fails.",
 )
 @click.option(
     "--decode-workers", type=click.IntRange(1), help="XDG: image decoding threads (default 4)."

@@ -20,3 +20,9 @@ def score_store_path(database: str | Path) -> Path:
 # many images in the candidate pairs that first mapping costs hours on a CPU, so ``--scorer auto``
 # takes the geometric scorer (graph only) and says so; ``--scorer conflict`` forces the mapping.
 CONFLICT_MAX_IMAGES = 1000
+
+# ``--compile`` left to auto: the XDG engine compiles its pair pass (torch.compile, inductor)
+# on a CPU running bf16 when a run has at least this many pairs and a C++ compiler is found.
+# Measured (README, engine): compiling costs about half a minute per batch shape and then
+# saves a third to a half of the bf16 time per pair at 560 px; 300 pairs pay it back with room.
+COMPILE_MIN_PAIRS = 300

@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
-from conftest import R, keyed_pairs, random_pixels, run
+from conftest import PAIRS, R, keyed_pairs, random_pixels, run
 
+from xdg_filter.defaults import COMPILE_MIN_PAIRS
 from xdg_filter.engine import FolderImages, MemoryImages, PairEngine
 from xdg_filter.engine.batching import auto_batch_size, bytes_per_pair
+from xdg_filter.engine.engine import _compile_pays
 from xdg_filter.model.preprocess import to_tensor
 
 
@@ -132,3 +139,44 @@ def test_torch_compile_gives_the_same_scores(sharp_xdg, pixels):
     compiled = run(PairEngine(sharp_xdg, batch_size=4, compile=True), pairs, MemoryImages(pixels))
     assert compiled.keys() == eager.keys()
     assert max(abs(compiled[k] - eager[k]) for k in eager) <= 1e-5
+
+
+def test_compile_left_to_auto_stays_eager_for_a_few_pairs_and_says_why(sharp_xdg, pixels):
+    engine = PairEngine(sharp_xdg, batch_size=4, dtype="bf16", compile=None)
+    scores = run(engine, keyed_pairs(), MemoryImages(pixels))
+    assert len(scores) == len(PAIRS)
+    if engine.amp == torch.bfloat16:
+        assert engine.compile_state == (
+            f"eager: {len(PAIRS)} pairs, fewer than the {COMPILE_MIN_PAIRS} that repay compiling"
+        )
+    assert PairEngine(sharp_xdg, compile=False).compile_state == "off"
+
+
+def test_compile_auto_is_only_chosen_where_it_was_measured_to_pay(monkeypatch):
+    cpu, many = torch.device("cpu"), COMPILE_MIN_PAIRS
+    assert _compile_pays(cpu, torch.float32, many)[0] is False  # fp32: not measured to pay
+    assert _compile_pays(torch.device("cuda"), torch.bfloat16, many)[0] is False
+    assert _compile_pays(cpu, torch.bfloat16, many - 1)[0] is False
+    monkeypatch.setenv("PATH", "")  # no C++ compiler to be found
+    monkeypatch.delenv("CXX", raising=False)
+    assert _compile_pays(cpu, torch.bfloat16, many) == (
+        False,
+        "no C++ compiler on the PATH (inductor needs one on the CPU)",
+    )
+
+
+@pytest.mark.slow
+def test_a_failing_compile_falls_back_to_eager_with_a_warning(tmp_path):
+    """A real inductor failure (its C++ compiler is /bin/false, a cold compile cache): the
+    engine warns once, scores eagerly, and gives the eager scores."""
+    env = dict(os.environ, CXX="/bin/false", TORCHINDUCTOR_CACHE_DIR=str(tmp_path / "cache"))
+    env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).parents[1]), *sys.path])
+    result = subprocess.run(
+        [sys.executable, "-m", "helpers.compile_fallback"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "fell back: eager: torch.compile failed" in result.stdout

@@ -30,6 +30,9 @@ MLP and head (under 1 % of the FLOPs) run in fp32 on fp32 camera tokens in every
 from __future__ import annotations
 
 import copy
+import os
+import shutil
+import warnings
 from collections.abc import Hashable, Iterator, Sequence
 from typing import NamedTuple
 
@@ -37,6 +40,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from xdg_filter.defaults import COMPILE_MIN_PAIRS
 from xdg_filter.engine.batching import auto_batch_size, default_cache_mem
 from xdg_filter.engine.loader import ImageSource
 from xdg_filter.engine.prefix_cache import PrefixCache
@@ -63,7 +67,7 @@ class PairEngine:
         batch_size: int | None = None,
         cache_mem: int | None = None,
         dtype: str | torch.dtype | None = None,
-        compile: bool = False,
+        compile: bool | None = False,
         copy_model: bool = True,
     ):
         """``model`` is copied (unless ``copy_model`` is False) and its LoRA merged.
@@ -72,7 +76,10 @@ class PairEngine:
         memory; ``cache_mem``: prefix-cache budget in bytes, by default ``default_cache_mem``;
         ``dtype``: 'auto', 'fp32', 'bf16', 'fp16' or a torch dtype (``resolve_dtype``; default:
         the model's ``inference_dtype``); ``compile``: run the per-pair blocks through
-        ``torch.compile``.
+        ``torch.compile`` (True), never (False), or when it pays (None: a CPU in bf16, at
+        least ``COMPILE_MIN_PAIRS`` pairs in a call of :meth:`score`, a C++ compiler on the
+        PATH for inductor). Should compiling fail, the engine warns and runs eagerly; what it
+        did is in ``compile_state``.
         """
         if batch_size is not None and batch_size < 1:
             raise ValueError(f"batch size must be at least 1, not {batch_size}")
@@ -98,9 +105,10 @@ class PairEngine:
             torch.set_float32_matmul_precision("high")
         self.batch_size = batch_size
         self.cache_mem = default_cache_mem(self.device) if cache_mem is None else int(cache_mem)
+        self.compile = compile
+        self.compile_state = "off"  # "off", "compiled", "eager: <why>" after a score call
+        self._compiled = None
         self._pair_probabilities = self._uncompiled_pair_probabilities
-        if compile:
-            self._pair_probabilities = torch.compile(self._uncompiled_pair_probabilities)
         self.cache: PrefixCache | None = None  # the last run's, for its statistics
 
     def batch_size_for(self, resolution: int) -> int:
@@ -121,6 +129,7 @@ class PairEngine:
         ImageError, or with ``skip_unreadable`` makes its pairs outcomes with an ``error``.
         """
         failed: dict[str, str] = {}
+        self._choose_compile(len(pairs))
         schedule = Schedule([(a, b) for _, a, b in pairs], self.batch_size_for(images.resolution))
         images.plan(schedule.first_need_order())
         self.cache = cache = PrefixCache(self.cache_mem, schedule.next_use)
@@ -159,7 +168,32 @@ class PairEngine:
             tokens = torch.stack([cache.get(name) for name in names])
             index_a = torch.tensor([slot[a] for _, a, _ in todo], device=self.device)
             index_b = torch.tensor([slot[b] for _, _, b in todo], device=self.device)
-            return self._pair_probabilities(tokens, index_a, index_b).tolist()
+            try:
+                return self._pair_probabilities(tokens, index_a, index_b).tolist()
+            except Exception as err:  # inductor's failures have no common class
+                if self._pair_probabilities is self._uncompiled_pair_probabilities:
+                    raise
+                why = str(err).strip().splitlines()[0][:200] if str(err).strip() else ""
+                self.compile_state = f"eager: torch.compile failed ({type(err).__name__}: {why})"
+                warnings.warn(f"{self.compile_state}; scoring continues eagerly", stacklevel=2)
+                self._pair_probabilities = self._uncompiled_pair_probabilities
+                return self._pair_probabilities(tokens, index_a, index_b).tolist()
+
+    def _choose_compile(self, num_pairs: int) -> None:
+        """Compiled or eager pair pass for a call of :meth:`score` (see ``compile``)."""
+        if self.compile_state.startswith("eager: torch.compile failed"):
+            return  # failed once in this engine: not again
+        wanted, why = self.compile, "--compile"
+        if wanted is None:
+            wanted, why = _compile_pays(self.device, self.amp, num_pairs)
+        if not wanted:
+            self.compile_state = "off" if self.compile is False else f"eager: {why}"
+            self._pair_probabilities = self._uncompiled_pair_probabilities
+            return
+        if self._compiled is None:
+            self._compiled = torch.compile(self._uncompiled_pair_probabilities)
+        self.compile_state = "compiled"
+        self._pair_probabilities = self._compiled
 
     def _autocast(self):
         return torch.autocast(self.device.type, dtype=self.amp, enabled=self.amp is not None)
@@ -214,6 +248,18 @@ class PairEngine:
         flat = state.tokens.reshape(batch, views * n, dim)
         token0 = block.forward_queries(flat, global_positions, queries)
         return torch.cat((state.local_tokens[:, :, 0], token0), dim=-1)
+
+
+def _compile_pays(device: torch.device, amp: torch.dtype | None, num_pairs: int):
+    """(compile?, why) for ``compile=None``: only where it was measured to pay."""
+    if device.type != "cpu" or amp != torch.bfloat16:
+        return False, "auto compiles bf16 on the CPU only (measured there)"
+    if num_pairs < COMPILE_MIN_PAIRS:
+        return False, f"{num_pairs} pairs, fewer than the {COMPILE_MIN_PAIRS} that repay compiling"
+    compilers = (os.environ.get("CXX"), "g++", "c++", "clang++")
+    if not any(c and shutil.which(c) for c in compilers):
+        return False, "no C++ compiler on the PATH (inductor needs one on the CPU)"
+    return True, ""
 
 
 def _grid(tokens: int) -> tuple[int, int]:

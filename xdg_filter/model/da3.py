@@ -89,20 +89,28 @@ class RotaryPositionEmbedding2D(nn.Module):
 
     def _head_tables(self, positions: Tensor, head_dim: int, like: Tensor):
         """cos and signed sin over a whole head, (B or 1, 1, N, head_dim), for ``positions``."""
+        if torch.compiler.is_compiling():
+            # Traced: no host sync and no Python cache. A table row depends only on its
+            # position, so a table as long as the token count (positions never exceed it)
+            # gives the same rows as one cut at positions.max() + 1.
+            return self._gather(positions, head_dim, like, positions.shape[-2] + 1)
         key = (positions.cpu().numpy().tobytes(), tuple(positions.shape), head_dim, like.dtype)
         key += (like.device,)
         if key not in self._gathered:
-            half = head_dim // 2
-            cos, sin = self._tables(half, int(positions.max()) + 1, like)
-            sign = torch.ones(half, dtype=like.dtype, device=like.device)
-            sign[: half // 2] = -1
-            rows, cols = positions[..., 0], positions[..., 1]
-            full_cos = torch.cat((F.embedding(rows, cos), F.embedding(cols, cos)), dim=-1)
-            full_sin = torch.cat((F.embedding(rows, sin) * sign, F.embedding(cols, sin) * sign), -1)
             if len(self._gathered) >= self._kept:
                 self._gathered.pop(next(iter(self._gathered)))
-            self._gathered[key] = (full_cos[:, None], full_sin[:, None])
+            self._gathered[key] = self._gather(positions, head_dim, like, int(positions.max()) + 1)
         return self._gathered[key]
+
+    def _gather(self, positions: Tensor, head_dim: int, like: Tensor, length: int):
+        half = head_dim // 2
+        cos, sin = self._tables(half, length, like)
+        sign = torch.ones(half, dtype=like.dtype, device=like.device)
+        sign[: half // 2] = -1
+        rows, cols = positions[..., 0], positions[..., 1]
+        full_cos = torch.cat((F.embedding(rows, cos), F.embedding(cols, cos)), dim=-1)
+        full_sin = torch.cat((F.embedding(rows, sin) * sign, F.embedding(cols, sin) * sign), -1)
+        return full_cos[:, None], full_sin[:, None]
 
     def forward(self, tokens: Tensor, positions: Tensor) -> Tensor:
         """tokens (B, heads, N, head_dim), positions (B or 1, N, 2) integer (y, x)."""

@@ -29,7 +29,7 @@ class ScorerOptions:
     cache_mem: int | None = None  # bytes; None: a quarter of the free memory
     no_score_cache: bool = False
     score_cache: Path | None = None  # None: DATABASE.xdg-scores.sqlite
-    compile: bool = False
+    compile: bool | None = None  # None: when it pays (the engine's rule)
     decode_workers: int | None = None  # image decoding threads
 
 

@@ -53,14 +53,16 @@ class XDGScorer:
         model: XDGClassifier | None = None,
         cache_mem: int | None = None,
         score_cache: bool | str | Path = True,
-        compile: bool = False,
+        compile: bool | None = None,
         workers: int = 4,
     ):
         """``model``: an already built classifier (then ``weights`` is not read; it is copied,
         not modified). ``batch_size``: pairs per forward, by default from free memory;
         ``cache_mem``: prefix-cache bytes (default: ``engine.batching.default_cache_mem``);
         ``score_cache``: True for the store beside the database, a path, or False for none;
-        ``compile``: torch.compile the per-pair blocks; ``workers``: image decode threads."""
+        ``compile``: torch.compile the per-pair blocks (True), never (False), or when it pays
+        (None: ``PairEngine``'s rule, bf16 on a CPU for many pairs); ``workers``: image decode
+        threads."""
         try:
             self.resolution = check_resolution(resolution)
             self.device = resolve_device(device) if model is None else model.mean.device
@@ -177,6 +179,7 @@ class XDGScorer:
         finally:
             progress.close()
             self.details["pairs_per_second"] = progress.rate()
+            self.details["compile"] = engine.compile_state
             images.close()
             if store is not None:
                 store.close()
