@@ -6,7 +6,8 @@
 
 First the roofline: a GEMM of each of the model's own linear shapes (qkv, proj, fc1, fc2 on
 the token count of one engine forward) is timed in fp32 and in bf16 (weights already bf16)
-on the same threads, and their FLOP-weighted rate is the measured roofline of that precision.
+on the same threads, and their FLOP-weighted rate is the measured roofline of that precision;
+it is measured again after the runs and the better of the two is used.
 Then, per config@resolution, on one pair graph:
 
 (a) naive, shaped like the reference: one pair at a time, both orders as full backbone passes
@@ -270,7 +271,7 @@ def main() -> None:
         batch = PairEngine(model, batch_size=args.batch_size).batch_size_for(resolution)
         tokens = batch * 4 * ((resolution // DA3_CONFIGS[backbone].patch_size) ** 2 + 1)
         roof = {d: gemm_roofline(backbone, tokens, _DTYPE[d], device) for d in args.dtypes}
-        print(f"{spec}: measured GEMM roofline at {tokens} tokens: "
+        print(f"{spec}: measured GEMM roofline at {tokens} tokens, before: "
               + ", ".join(f"{d} {r:.2f} TFLOP/s" for d, r in roof.items()), flush=True)  # fmt: skip
         graph = f"{images}img x{min(degree, images - 1)} ={len(pairs)}p"
         runs = [(d, False) for d in args.dtypes]
@@ -299,6 +300,14 @@ def main() -> None:
                 print(f"{spec}: {label}: first run {first:.1f} s, then {seconds:.1f} s "
                       f"({len(pairs)} pairs, a fresh engine each time)", flush=True)  # fmt: skip
                 results[label] = (p, seconds / len(pairs), mem, dtype, len(pairs))
+        # Measured again after the runs, and the better of the two kept: a roofline is what the
+        # GEMMs can do here, and a single measurement taken while the clock or another tenant
+        # held the cores back would make every fraction look better than it is.
+        after = {d: gemm_roofline(backbone, tokens, _DTYPE[d], device) for d in args.dtypes}
+        roof = {d: max(roof[d], after[d]) for d in roof}
+        print(f"{spec}: measured GEMM roofline at {tokens} tokens, after: "
+              + ", ".join(f"{d} {r:.2f} TFLOP/s" for d, r in after.items())
+              + "; %roof uses the better of the two", flush=True)  # fmt: skip
         reference = results.get("engine fp32", results.get("naive fp32"))[0]
         naive_per = results["naive fp32"][1] if "naive fp32" in results else None
         for label, (p, per, mem, dtype, count) in results.items():
