@@ -115,6 +115,8 @@ class Report:
         lines.append(
             f"  scorer      {self.scorer}{f' ({self.scorer_note})' if self.scorer_note else ''}"
         )
+        if self.scorer_details.get("looked_at"):
+            lines.append(f"  evidence    {self.scorer_details['looked_at']}")
         lines.append(
             f"  pairs       {n} candidates (>= {self.min_inliers} inliers), "
             f"{self.listing.below_min_inliers} below --min-inliers left untouched"

@@ -140,6 +140,7 @@ class ConflictScorer:
         pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
         p, details = self.score_rounds(inputs.database, inputs.images, pairs, inliers)
         details["seconds"] = round(time.perf_counter() - start, 3)
+        details["looked_at"] = looked_at(details, len(pairs))
         self.details = details
         return PairScores(p_match=p)
 
@@ -154,6 +155,7 @@ class ConflictScorer:
         settings maps once).
         """
         p = {pid: 1.0 for pid, _, _ in pairs}
+        num_images = len({i for _, a, b in pairs for i in (a, b)})  # for the progress bar
         details: dict = {"rounds": [], "mapping_seconds": 0.0}
         with tempfile.TemporaryDirectory(prefix="xdg-conflict-") as scratch:
             copy = Path(scratch) / "database.db"
@@ -164,7 +166,9 @@ class ConflictScorer:
                 if index == 0 and first is not None:
                     models, seconds = first
                 else:
-                    models, seconds = reconstruct(copy, images, Path(scratch) / f"s{index}", self)
+                    models, seconds = reconstruct(
+                        copy, images, Path(scratch) / f"s{index}", self, num_images
+                    )
                 details["mapping_seconds"] += seconds
                 alive = [pair for pair in pairs if p[pair[0]] >= KEEP_THRESHOLD]
                 scores, found = self.score_models(models, alive, inliers)
@@ -374,8 +378,23 @@ class ConflictScorer:
         return self._cache[key]
 
 
-def reconstruct(database: Path, images: Path | None, output: Path, scorer: ConflictScorer):
-    """pycolmap incremental mapping (seed 0) of ``database``: (models, seconds)."""
+def looked_at(details: dict, num_pairs: int) -> str:
+    """One line for the summary: what the scorer looked at, and what it kept unjudged."""
+    rounds = details["rounds"]
+    cut = sum(len(r["splits"]) for r in rounds)
+    return (
+        f"{len(rounds)} mapping round(s) of a private copy ({details['mapping_seconds']:.0f} s), "
+        f"first: {rounds[0]['models']} model(s); judged {details['pairs_judged']} of {num_pairs} "
+        f"pairs, kept {details['pairs_not_judged_kept']} it could not judge (an image not "
+        f"registered, or the two in different models); {cut} split(s) cut"
+    )
+
+
+def reconstruct(
+    database: Path, images: Path | None, output: Path, scorer: ConflictScorer, num_images: int = 0
+):
+    """pycolmap incremental mapping (seed 0) of ``database``: (models, seconds). A progress bar
+    over ``num_images`` on a terminal (none in a log or a pipe)."""
     import pycolmap
 
     from xdg_filter.colmap.mapping import run_mapping
@@ -384,10 +403,10 @@ def reconstruct(database: Path, images: Path | None, output: Path, scorer: Confl
         database,
         images,
         output,
-        images_total=0,
+        images_total=num_images,
         num_threads=scorer.num_threads,
         seed=0,
-        progress=False,
+        progress=True,
     )
     return [pycolmap.Reconstruction(str(m.path)) for m in result.models], result.seconds
 
