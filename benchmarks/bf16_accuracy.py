@@ -78,6 +78,9 @@ VARIANTS = {
     "bf16 (engine: bf16 matmuls, fp32 residual)": lambda model: PairEngine(model, dtype="bf16"),
     "bf16 residual stream": BF16ResidualEngine,
     "fp32 weights under bf16 autocast (reference)": reference_autocast_engine,
+    "bf16 compiled (the engine under torch.compile)": lambda model: PairEngine(
+        model, dtype="bf16", compile=True
+    ),
 }
 
 
@@ -87,6 +90,12 @@ def score(model, images: Path, pairs, resolution: int, variant: str):
         torch.set_float32_matmul_precision("highest")
     engine = PairEngine(model, dtype="fp32") if variant == "fp32" else VARIANTS[variant](model)
     features = []
+    if variant != "fp32":
+        # Only fp32's features are read, and a hook that appends to a list would make a
+        # compiled pass recompile on every batch (until dynamo's recompile limit: then eager).
+        with FolderImages(images, resolution) as source:
+            p = {o.key: o.p_match for batch in engine.score(pairs, source) for o in batch}
+        return np.array([p[k] for k, _, _ in pairs]), None
     last = engine.model.classifier.proj[-1]
     hook = last.register_forward_hook(lambda module, inputs, out: features.append(inputs[0]))
     with FolderImages(images, resolution) as source:
