@@ -135,3 +135,20 @@ def test_an_image_size_off_the_patch_grid_is_refused(small):
 def test_groups_of_three_views_are_refused(small):
     with pytest.raises(ValueError, match="only pairs"):
         small(images(1, 3))
+
+
+def test_rope_tables_kept_from_an_inference_pass_do_not_break_training(small, both_orders):
+    """The RoPE tables are kept per position set; tables made under inference_mode (the engine)
+    must not be reused where autograd records (xdg-filter train on the same model)."""
+    x, expected = both_orders  # computed under inference_mode: its tables are kept
+    weight = small.blocks[-1].attn.qkv.weight
+    try:
+        with torch.enable_grad():
+            weight.requires_grad_(True)
+            tokens = small(x)
+            sum(t.sum() for t in tokens).backward()
+        assert weight.grad is not None
+        for got, want in zip(tokens, expected, strict=True):
+            torch.testing.assert_close(got.detach(), want)
+    finally:
+        small.zero_grad(set_to_none=True)

@@ -95,7 +95,8 @@ class RotaryPositionEmbedding2D(nn.Module):
             # gives the same rows as one cut at positions.max() + 1.
             return self._gather(positions, head_dim, like, positions.shape[-2] + 1)
         key = (positions.cpu().numpy().tobytes(), tuple(positions.shape), head_dim, like.dtype)
-        key += (like.device,)
+        # Tables made under inference_mode cannot enter autograd: kept apart from the others.
+        key += (like.device, torch.is_inference_mode_enabled())
         if key not in self._gathered:
             if len(self._gathered) >= self._kept:
                 self._gathered.pop(next(iter(self._gathered)))
