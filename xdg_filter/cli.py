@@ -258,27 +258,36 @@ def filter_command(database, **kw) -> None:
             shard_handler(options, kw["scorer"], scorer_options, kw["shard"], quiet=quiet)
             return
         worker = Worker.from_env()
-        if worker is not None:
-            worker.init()
-            if scorer_options.device == "auto":
-                scorer_options.device = worker.device
-
-        def make():
-            scorer = make_scorer(kw["scorer"], scorer_options)
-            return scorer if worker is None else DistributedScorer(scorer, worker)
-
-        if worker is not None and worker.rank != 0:
-            score_read_only(options, make)  # rank 0 alone decides, edits, maps and reports
+        if worker is None:
+            scored_handler(options, kw, scorer_options, None, quiet=quiet, as_json=as_json)
             return
-        if kw["do_sweep"]:
-            sweep_handler(options, make, quiet=quiet, as_json=as_json)
-            return
-        filter_handler(options, make, quiet=quiet, as_json=as_json)
+        worker.init()
+        try:
+            scored_handler(options, kw, scorer_options, worker, quiet=quiet, as_json=as_json)
+        finally:
+            worker.close()
     except XdgFilterError as err:
         fail(err)
     except KeyboardInterrupt:
         # run() says what the edit did once it has begun; a bare Ctrl-C comes from before it.
         fail(Interrupted("interrupted before the edit: the database is unchanged"))
+
+
+def scored_handler(options, kw, scorer_options, worker, *, quiet: bool, as_json: bool) -> None:
+    """A run that scores here: a filter run or a sweep, alone or as one torchrun worker."""
+    if worker is not None and scorer_options.device == "auto":
+        scorer_options.device = worker.device
+
+    def make():
+        scorer = make_scorer(kw["scorer"], scorer_options)
+        return scorer if worker is None else DistributedScorer(scorer, worker)
+
+    if worker is not None and worker.rank != 0:
+        score_read_only(options, make)  # rank 0 alone decides, edits, maps and reports
+    elif kw["do_sweep"]:
+        sweep_handler(options, make, quiet=quiet, as_json=as_json)
+    else:
+        filter_handler(options, make, quiet=quiet, as_json=as_json)
 
 
 def filter_handler(options: FilterOptions, make, *, quiet: bool, as_json: bool) -> None:

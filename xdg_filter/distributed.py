@@ -49,6 +49,15 @@ class Worker:
             if backend == "nccl":
                 torch.cuda.set_device(self.local_rank)
 
+    def close(self) -> None:
+        """Destroy the process group before the interpreter exits: left to finalisation, gloo's
+        worker thread can free a finished collective's tensors after Python is gone and abort
+        the process (SIGABRT, "terminate called without an active exception")."""
+        import torch.distributed as dist
+
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
 
 class DistributedScorer:
     """Each torchrun rank scores its block; every rank gets all scores back."""
