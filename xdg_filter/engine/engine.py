@@ -108,6 +108,7 @@ class PairEngine:
         self.compile = compile
         self.compile_state = "off"  # "off", "compiled", "eager: <why>" after a score call
         self._compiled = None
+        self._compile_failed = False  # once failed, this engine stays eager
         self._pair_probabilities = self._uncompiled_pair_probabilities
         self.cache: PrefixCache | None = None  # the last run's, for its statistics
 
@@ -173,17 +174,20 @@ class PairEngine:
             except Exception as err:  # inductor's failures have no common class
                 if self._pair_probabilities is self._uncompiled_pair_probabilities:
                     raise
-                why = str(err).strip().splitlines()[0][:200] if str(err).strip() else ""
-                self.compile_state = f"eager: torch.compile failed ({type(err).__name__}: {why})"
+                first_line = (str(err).strip().splitlines() or [""])[0][:200]
+                self.compile_state = (
+                    f"eager: torch.compile failed ({type(err).__name__}: {first_line})"
+                )
                 warnings.warn(f"{self.compile_state}; scoring continues eagerly", stacklevel=2)
+                self._compile_failed = True
                 self._pair_probabilities = self._uncompiled_pair_probabilities
                 return self._pair_probabilities(tokens, index_a, index_b).tolist()
 
     def _choose_compile(self, num_pairs: int) -> None:
         """Compiled or eager pair pass for a call of :meth:`score` (see ``compile``)."""
-        if self.compile_state.startswith("eager: torch.compile failed"):
-            return  # failed once in this engine: not again
-        wanted, why = self.compile, "--compile"
+        if self._compile_failed:
+            return  # compile_state already says why
+        wanted, why = self.compile, ""
         if wanted is None:
             wanted, why = _compile_pays(self.device, self.amp, num_pairs)
         if not wanted:
