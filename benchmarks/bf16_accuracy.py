@@ -74,6 +74,60 @@ def reference_autocast_engine(model) -> PairEngine:
     return engine
 
 
+class Fp32PartsEngine(PairEngine):
+    """Benchmark-only: the engine's bf16, but some parts in full fp32 (fp32 weights, autocast
+    off): where does the bf16 error come from? ``blocks``: block indices; ``embed``: the
+    patch embedding; ``attention``: every SDPA call (on fp32 q, k, v)."""
+
+    def __init__(self, model, blocks=(), embed=False, attention=False):
+        super().__init__(model, dtype="bf16")
+        parts = [self.da3.blocks[i] for i in blocks] + ([self.da3.patch_embed] if embed else [])
+        for part in parts:
+            part.float()
+            part.forward = _without_autocast(part.forward)
+            if hasattr(part, "forward_queries"):  # the last block: camera tokens only
+                part.forward_queries = _without_autocast(part.forward_queries)
+        if attention:
+            for block in self.da3.blocks:
+                block.attn.forward = _without_autocast(block.attn.forward, fp32_sdpa=True)
+                block.attn.forward_queries = _without_autocast(block.attn.forward_queries, True)
+
+
+def bf16_rounded_weights_engine(model) -> PairEngine:
+    """fp32 throughout, but every matmul weight rounded to bf16 and back: the part of the bf16
+    error that the weights alone make (the engine's and the reference's bf16 use these
+    values)."""
+    engine = PairEngine(model, dtype="fp32")
+    with torch.no_grad():
+        for module in engine.da3.modules():
+            if isinstance(module, (torch.nn.Linear, torch.nn.Conv2d)):
+                module.weight.copy_(module.weight.bfloat16().float())
+    return engine
+
+
+def _without_autocast(forward, fp32_sdpa=False):
+    """``forward`` on fp32 inputs with autocast off (only around SDPA when ``fp32_sdpa``)."""
+
+    def run(*args, **kwargs):
+        if fp32_sdpa:
+            sdpa = torch.nn.functional.scaled_dot_product_attention
+
+            def fp32(q, k, v, *rest, **options):
+                with torch.autocast(q.device.type, enabled=False):
+                    return sdpa(q.float(), k.float(), v.float(), *rest, **options).to(q.dtype)
+
+            torch.nn.functional.scaled_dot_product_attention = fp32
+            try:
+                return forward(*args, **kwargs)
+            finally:
+                torch.nn.functional.scaled_dot_product_attention = sdpa
+        floats = [a.float() if torch.is_tensor(a) and a.is_floating_point() else a for a in args]
+        with torch.autocast(floats[0].device.type, enabled=False):
+            return forward(*floats, **kwargs)
+
+    return run
+
+
 VARIANTS = {
     "bf16 (engine: bf16 matmuls, fp32 residual)": lambda model: PairEngine(model, dtype="bf16"),
     "bf16 residual stream": BF16ResidualEngine,
@@ -81,7 +135,15 @@ VARIANTS = {
     "bf16 compiled (the engine under torch.compile)": lambda model: PairEngine(
         model, dtype="bf16", compile=True
     ),
+    # Where the error comes from (not run by default: --variants "NAME" ...).
+    "bf16, attention (SDPA) in fp32": lambda model: Fp32PartsEngine(model, attention=True),
+    "bf16, patch embedding + blocks 0-3 in fp32": lambda model: Fp32PartsEngine(
+        model, blocks=range(4), embed=True
+    ),
+    "bf16, blocks 8-11 in fp32": lambda model: Fp32PartsEngine(model, blocks=range(8, 12)),
+    "fp32, matmul weights rounded to bf16": bf16_rounded_weights_engine,
 }
+DEFAULT_VARIANTS = list(VARIANTS)[:4]
 
 
 def score(model, images: Path, pairs, resolution: int, variant: str):
@@ -161,7 +223,9 @@ def main() -> None:
     parser.add_argument("--images", type=int, default=12, help="demo cameras (pairs: n(n-1)/2)")
     parser.add_argument("--resolutions", type=int, nargs="*", default=[280, 560])
     parser.add_argument("--steps", type=int, default=40, help="logistic-regression steps")
-    parser.add_argument("--variants", nargs="*", default=list(VARIANTS), help="bf16 set-ups")
+    parser.add_argument(
+        "--variants", nargs="*", default=DEFAULT_VARIANTS, help=f"bf16 set-ups: {list(VARIANTS)}"
+    )
     parser.add_argument("--tau", type=float, default=0.8)
     args = parser.parse_args()
     if args.device == "cpu":
