@@ -77,16 +77,19 @@ def reference_autocast_engine(model) -> PairEngine:
 class Fp32PartsEngine(PairEngine):
     """Benchmark-only: the engine's bf16, but some parts in full fp32 (fp32 weights, autocast
     off): where does the bf16 error come from? ``blocks``: block indices; ``embed``: the
-    patch embedding; ``attention``: every SDPA call (on fp32 q, k, v)."""
+    patch and position embedding; ``attention``: every SDPA call (on fp32 q, k, v)."""
 
-    def __init__(self, model, blocks=(), embed=False, attention=False):
-        super().__init__(model, dtype="bf16")
-        parts = [self.da3.blocks[i] for i in blocks] + ([self.da3.patch_embed] if embed else [])
-        for part in parts:
-            part.float()
+    def __init__(self, model, blocks=(), embed=False, attention=False, **engine_options):
+        super().__init__(model, dtype="bf16", **engine_options)
+        fp32 = PairEngine(model, dtype="fp32").da3  # LoRA merged the same way, never cast
+        if embed:  # the patch embedding and the position embedding added to it
+            self.da3.patch_embed.float().load_state_dict(fp32.patch_embed.state_dict())
+            self.da3.embed = _without_autocast(self.da3.embed)
+        for i in blocks:
+            part = self.da3.blocks[i]
+            part.float().load_state_dict(fp32.blocks[i].state_dict())
             part.forward = _without_autocast(part.forward)
-            if hasattr(part, "forward_queries"):  # the last block: camera tokens only
-                part.forward_queries = _without_autocast(part.forward_queries)
+            part.forward_queries = _without_autocast(part.forward_queries)
         if attention:
             for block in self.da3.blocks:
                 block.attn.forward = _without_autocast(block.attn.forward, fp32_sdpa=True)

@@ -4,7 +4,9 @@ settings around it."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -55,6 +57,32 @@ def test_bf16_p_match_is_close_to_fp32(sharp_xdg, pixels):
     assert bf16.keys() == fp32.keys()
     assert max(abs(bf16[k] - fp32[k]) for k in fp32) <= 5e-3  # bf16 rounding, not 1e-5
     assert len({round(p, 3) for p in bf16.values()}) > 4  # still tells the pairs apart
+
+
+def test_the_accuracy_benchmarks_fp32_parts_really_run_in_fp32(sharp_xdg, pixels):
+    """benchmarks/bf16_accuracy.py splits the bf16 error by parts: with every part back in fp32
+    it must give fp32's p, and with only the weights rounded, neither fp32's nor bf16's."""
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bf16_accuracy.py"
+    spec = importlib.util.spec_from_file_location("bf16_accuracy", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    depth = sharp_xdg.da3.config.depth
+    fp32 = score_all(PairEngine(sharp_xdg, dtype="fp32", batch_size=3), pixels)
+    bf16 = score_all(PairEngine(sharp_xdg, dtype="bf16", batch_size=3), pixels)
+    every_part = bench.Fp32PartsEngine(
+        sharp_xdg, blocks=range(depth), embed=True, attention=True, batch_size=3
+    )
+    attention = bench.Fp32PartsEngine(sharp_xdg, attention=True, batch_size=3)
+    parts = {name: score_all(e, pixels) for name, e in (("all", every_part), ("attn", attention))}
+    rounded = score_all(bench.bf16_rounded_weights_engine(sharp_xdg), pixels)
+
+    def gap(a, b):
+        return max(abs(a[k] - b[k]) for k in fp32)
+
+    assert gap(parts["all"], fp32) <= 1e-5
+    assert gap(bf16, fp32) > 1e-4  # so the first check could tell
+    assert min(gap(parts["attn"], bf16), gap(parts["attn"], fp32)) > 0
+    assert min(gap(rounded, fp32), gap(rounded, bf16)) > 0
 
 
 def test_auto_runs_bf16_exactly_where_the_cpu_has_native_bf16(sharp_xdg):
