@@ -92,8 +92,8 @@ class Fp32PartsEngine(PairEngine):
             part.forward_queries = _without_autocast(part.forward_queries)
         if attention:
             for block in self.da3.blocks:
-                block.attn.forward = _without_autocast(block.attn.forward, fp32_sdpa=True)
-                block.attn.forward_queries = _without_autocast(block.attn.forward_queries, True)
+                block.attn.forward = _with_fp32_attention(block.attn.forward)
+                block.attn.forward_queries = _with_fp32_attention(block.attn.forward_queries)
 
 
 def bf16_rounded_weights_engine(model) -> PairEngine:
@@ -108,22 +108,10 @@ def bf16_rounded_weights_engine(model) -> PairEngine:
     return engine
 
 
-def _without_autocast(forward, fp32_sdpa=False):
-    """``forward`` on fp32 inputs with autocast off (only around SDPA when ``fp32_sdpa``)."""
+def _without_autocast(forward):
+    """``forward`` on fp32 inputs with autocast off."""
 
     def run(*args, **kwargs):
-        if fp32_sdpa:
-            sdpa = torch.nn.functional.scaled_dot_product_attention
-
-            def fp32(q, k, v, *rest, **options):
-                with torch.autocast(q.device.type, enabled=False):
-                    return sdpa(q.float(), k.float(), v.float(), *rest, **options).to(q.dtype)
-
-            torch.nn.functional.scaled_dot_product_attention = fp32
-            try:
-                return forward(*args, **kwargs)
-            finally:
-                torch.nn.functional.scaled_dot_product_attention = sdpa
         floats = [a.float() if torch.is_tensor(a) and a.is_floating_point() else a for a in args]
         with torch.autocast(floats[0].device.type, enabled=False):
             return forward(*floats, **kwargs)
@@ -131,14 +119,36 @@ def _without_autocast(forward, fp32_sdpa=False):
     return run
 
 
-VARIANTS = {
+def _with_fp32_attention(forward):
+    """``forward`` (an attention module's) with its SDPA call run on fp32 q, k, v, autocast off;
+    everything else in it as before. The module calls ``F.scaled_dot_product_attention``, so
+    that name is swapped for the duration of the call (a benchmark runs one call at a time)."""
+    sdpa = torch.nn.functional.scaled_dot_product_attention
+
+    def fp32(q, k, v, *rest, **options):
+        with torch.autocast(q.device.type, enabled=False):
+            return sdpa(q.float(), k.float(), v.float(), *rest, **options).to(q.dtype)
+
+    def run(*args, **kwargs):
+        torch.nn.functional.scaled_dot_product_attention = fp32
+        try:
+            return forward(*args, **kwargs)
+        finally:
+            torch.nn.functional.scaled_dot_product_attention = sdpa
+
+    return run
+
+
+DEFAULT_VARIANTS = {
     "bf16 (engine: bf16 matmuls, fp32 residual)": lambda model: PairEngine(model, dtype="bf16"),
     "bf16 residual stream": BF16ResidualEngine,
     "fp32 weights under bf16 autocast (reference)": reference_autocast_engine,
     "bf16 compiled (the engine under torch.compile)": lambda model: PairEngine(
         model, dtype="bf16", compile=True
     ),
-    # Where the error comes from (not run by default: --variants "NAME" ...).
+}
+# Where the error comes from: run on request (--variants "NAME" ...).
+PARTS_VARIANTS = {
     "bf16, attention (SDPA) in fp32": lambda model: Fp32PartsEngine(model, attention=True),
     "bf16, patch embedding + blocks 0-3 in fp32": lambda model: Fp32PartsEngine(
         model, blocks=range(4), embed=True
@@ -146,7 +156,7 @@ VARIANTS = {
     "bf16, blocks 8-11 in fp32": lambda model: Fp32PartsEngine(model, blocks=range(8, 12)),
     "fp32, matmul weights rounded to bf16": bf16_rounded_weights_engine,
 }
-DEFAULT_VARIANTS = list(VARIANTS)[:4]
+VARIANTS = {**DEFAULT_VARIANTS, **PARTS_VARIANTS}
 
 
 def score(model, images: Path, pairs, resolution: int, variant: str):
@@ -227,7 +237,10 @@ def main() -> None:
     parser.add_argument("--resolutions", type=int, nargs="*", default=[280, 560])
     parser.add_argument("--steps", type=int, default=40, help="logistic-regression steps")
     parser.add_argument(
-        "--variants", nargs="*", default=DEFAULT_VARIANTS, help=f"bf16 set-ups: {list(VARIANTS)}"
+        "--variants",
+        nargs="*",
+        default=list(DEFAULT_VARIANTS),
+        help=f"bf16 set-ups: {list(VARIANTS)}",
     )
     parser.add_argument("--tau", type=float, default=0.8)
     args = parser.parse_args()
