@@ -96,8 +96,15 @@ def step(name: str, database: Path, fraction: float) -> dict:
             candidates = db.list_pairs(15).candidates
             removed = candidates[: int(len(candidates) * fraction)]
             clock = time.perf_counter()
-            edit = apply_edit(db, removed, {p.pair_id: 0.1 for p in removed})
-        result.update(pairs=edit.pairs, undo_log_s=edit.seconds_undo_log, edit_s=edit.seconds_edit)
+            # Every candidate scored, as in a filter run: the kept pairs' p is logged too.
+            scores = {p.pair_id: 0.9 for p in candidates} | {p.pair_id: 0.1 for p in removed}
+            edit = apply_edit(db, removed, scores)
+        result.update(
+            pairs=edit.pairs,
+            kept=len(candidates) - len(removed),
+            undo_log_s=edit.seconds_undo_log,
+            edit_s=edit.seconds_edit,
+        )
     elif name == "undo":
         with ColmapDatabase.open(database, writable=True) as db:
             result["pairs"] = undo_latest(db).pairs
@@ -182,7 +189,8 @@ def main() -> None:
         )
         print(f"{name:<28} {r['pairs']:>9} {r['seconds']:>8.2f} {r['peak_gib']:>9.2f}  {baseline}")
         if "undo_log_s" in r:
-            print(f"{'  of which undo log':<28} {'':>9} {r['undo_log_s']:>8.2f}")
+            kept = f"(+{r['kept']} kept p)"
+            print(f"{'  of which undo log':<28} {kept:>9} {r['undo_log_s']:>8.2f}")
             print(f"{'  of which edit':<28} {'':>9} {r['edit_s']:>8.2f}")
     ours = dict(rows)
     print(

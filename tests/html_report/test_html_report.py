@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import sqlite3
 from pathlib import Path
 
 import cv2
@@ -182,23 +183,60 @@ def test_the_report_command_refuses_the_database_as_output_with_exit_2(synthetic
     assert xdg("report", synthetic.database, "--out", undo_log).exit_code == 2
 
 
-def test_the_report_command_rebuilds_the_runs_removed_pairs_without_scoring(
+def forget_kept_scores(database: Path) -> None:
+    """Make the undo log look like one written before the kept pairs' scores were recorded."""
+    undo_log = database.with_name(database.name + ".xdg-undo.sqlite")
+    with sqlite3.connect(undo_log) as conn:
+        conn.execute("DROP TABLE run_kept")
+        for run_id, info in conn.execute("SELECT run_id, info FROM runs").fetchall():
+            info = json.loads(info)
+            del info["kept_scores"]
+            conn.execute("UPDATE runs SET info = ? WHERE run_id = ?", (json.dumps(info), run_id))
+    conn.close()
+
+
+def test_the_report_command_rebuilds_the_run_with_every_score_from_the_undo_log(
     synthetic, scores_file, tmp_path
 ):
+    """Not only XDG's: the file scorer keeps no score store, yet the rebuilt page has the kept
+    pairs' scores (from the run's undo-log record), so its histogram and sweep are whole."""
     report = filter_run(synthetic.database, scores_file)
     hashes = row_hashes(synthetic.database)
     result = xdg("report", synthetic.database, "--out", tmp_path / "again")
     assert result.exit_code == 0, result.stderr
     assert row_hashes(synthetic.database) == hashes
-    rebuilt = rebuild_report(synthetic.database).report
-    assert rebuilt.to_json()["removed"] == report.to_json()["removed"]
-    assert rebuilt.components_before == report.components_before
-    assert rebuilt.components_after == report.components_after
-    assert rebuilt.threshold == report.threshold and rebuilt.scorer == "file"
+    rebuilt = rebuild_report(synthetic.database)
+    assert rebuilt.report.to_json()["removed"] == report.to_json()["removed"]
+    assert rebuilt.report.components_before == report.components_before
+    assert rebuilt.report.components_after == report.components_after
+    assert rebuilt.report.threshold == report.threshold and rebuilt.report.scorer == "file"
+    assert rebuilt.report.p_match == pytest.approx(report.p_match)
+    assert f"p(match) of {report.kept} of {report.kept} kept pairs from run" in " ".join(
+        rebuilt.notes
+    )
     html = (tmp_path / "again" / "index.html").read_text(encoding="utf-8")
-    assert f"p(match) of {report.kept} kept pair(s) is not recorded" in html
+    assert "not recorded" not in html
+    assert "\u03c4 sweep" in html and "Kept pairs closest to \u03c4" in html
     for pair in report.removed:
         assert (tmp_path / "again" / "pairs" / f"{pair.pair_id}.jpg").is_file()
+
+
+def test_a_run_logged_before_kept_scores_were_recorded_says_they_are_not_known(
+    synthetic, scores_file, tmp_path
+):
+    report = filter_run(synthetic.database, scores_file)
+    forget_kept_scores(synthetic.database)
+    result = xdg("report", synthetic.database, "--out", tmp_path / "again")
+    assert result.exit_code == 0, result.stderr
+    html = (tmp_path / "again" / "index.html").read_text(encoding="utf-8")
+    assert f"p(match) of {report.kept} kept pair(s) is not recorded" in html
+    assert rebuild_report(synthetic.database).report.p_match == pytest.approx(
+        {pair.pair_id: report.p_match[pair.pair_id] for pair in report.removed}
+    )
+    # The next run on this older log records its kept scores again (the table comes back).
+    assert xdg("--undo", synthetic.database).exit_code == 0
+    again = filter_run(synthetic.database, scores_file)
+    assert rebuild_report(synthetic.database).report.p_match == pytest.approx(again.p_match)
 
 
 def test_the_report_command_says_when_no_run_is_applied(synthetic, tmp_path):
@@ -213,6 +251,7 @@ def test_the_report_command_takes_the_kept_pairs_scores_from_the_score_store(
     from xdg_filter.engine.score_store import ScoreStore
 
     report = filter_run(synthetic.database, scores_file)
+    forget_kept_scores(synthetic.database)  # else the run's own record gives them
     names = {c.pair_id: (c.name1, c.name2) for c in report.listing.candidates}
     fingerprints = {name: "f" + name for pair in names.values() for name in pair}
     with ScoreStore(store_path_for(synthetic.database), "model", 560) as store:

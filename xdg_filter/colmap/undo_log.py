@@ -5,6 +5,8 @@
 - ``runs``: state (``pending`` -> ``applied`` -> ``undone``), remove mode, the tables and
   columns copied, the owner (pid@host) and free-form info;
 - ``run_pairs``: the removed pairs with their names, inliers and p(match);
+- ``run_kept``: the p(match) of every pair the run scored and kept (what the report rebuilt
+  later shows for any scorer: only XDG keeps a score store of its own); not needed to undo;
 - ``saved_<table>``: every row the run changes, column for column (blobs and NULLs as stored);
 - ``run_images``: the *fingerprint* of the database the run belongs to: for each image of a
   removed pair, its name, keypoint count and a hash of its keypoints blob. A database
@@ -178,6 +180,9 @@ class UndoLog:
                 run_id INTEGER NOT NULL, pair_id INTEGER NOT NULL, image1 TEXT NOT NULL,
                 image2 TEXT NOT NULL, inliers INTEGER NOT NULL, p_match REAL,
                 PRIMARY KEY (run_id, pair_id));
+            CREATE TABLE IF NOT EXISTS undo.run_kept (
+                run_id INTEGER NOT NULL, pair_id INTEGER NOT NULL, p_match REAL NOT NULL,
+                PRIMARY KEY (run_id, pair_id)) WITHOUT ROWID;
             CREATE TABLE IF NOT EXISTS undo.run_images (
                 run_id INTEGER NOT NULL, image_id INTEGER NOT NULL, name TEXT,
                 keypoints INTEGER, keypoints_hash TEXT, PRIMARY KEY (run_id, image_id));
@@ -206,12 +211,21 @@ class UndoLog:
     # -- step 1 of an edit ---------------------------------------------------------------
 
     def record_run(self, removed, p_match, mode, tables: Sequence[str], info: dict) -> int:
-        """Log the run as pending, with a copy of every row it will change; returns its id.
+        """Log the run as pending, with a copy of every row it will change and the p(match)
+        of every scored pair it keeps (``p_match`` less ``removed``); returns its id.
 
         The run's lock is taken before the record becomes visible, so no other process can
         ever see this run pending without a live owner.
         """
         columns = {t: self.db.columns[t] for t in tables}
+        removed_ids = {p.pair_id for p in removed}
+        kept = [
+            (int(pair_id), float(p))
+            for pair_id, p in sorted(p_match.items())
+            if pair_id not in removed_ids and p is not None
+        ]
+        # The count says the kept scores were recorded (a run logged before they were has none).
+        info = {**info, "kept_scores": len(kept)}
         self.conn.execute("BEGIN")  # deferred: only the undo log is written, not the database
         run_id = None
         try:
@@ -242,6 +256,10 @@ class UndoLog:
                     (run_id, p.pair_id, p.name1, p.name2, p.num_inliers, p_match.get(p.pair_id))
                     for p in removed
                 ),
+            )
+            self.conn.executemany(
+                "INSERT INTO undo.run_kept VALUES (?, ?, ?)",
+                ((run_id, pair_id, p) for pair_id, p in kept),
             )
             image_ids = {i for p in removed for i in (p.image_id1, p.image_id2)}
             self.conn.executemany(
@@ -462,6 +480,7 @@ class UndoLog:
             for table in (
                 "runs",
                 "run_pairs",
+                "run_kept",
                 "run_images",
                 *(f"saved_{t}" for t in EDITED_TABLES),
             ):

@@ -6,8 +6,9 @@ What each fact comes from:
   are no longer candidates there (their rows are in the undo log as they were);
 - the removed pairs, their p(match), the scorer, tau, --min-inliers, the remove mode: the
   latest applied run of the undo log (``DATABASE.xdg-undo.sqlite``);
-- the p(match) of the kept pairs: the XDG score store (``DATABASE.xdg-scores.sqlite``) when
-  there is one; no other scorer keeps them, and then the page says so;
+- the p(match) of the kept pairs: the run's record in the undo log (every scorer's, since
+  the log keeps them), else the XDG score store (``DATABASE.xdg-scores.sqlite``) when there is
+  one; the page says where they came from, or that they are not known;
 - models: the numbered model folders of ``--then-map`` (``sparse-xdg/`` beside the database
   and ``sparse-xdg-unfiltered/``), or the folders given.
 
@@ -129,18 +130,23 @@ def rebuild_report(
     )
 
     kept = [c for c in candidates if c.pair_id not in removed_ids]
+    missing = recovered_from_run(run, kept, p_match, notes)
     store = Path(score_store) if score_store is not None else store_path_for(database)
     fingerprints = None
-    if images is not None and store.is_file():
+    if missing and images is not None and store.is_file():
         fingerprints = {
             name: file_fingerprint(images / name)
             for name in image_names.values()
             if (images / name).is_file()
         }
-    found = stored_scores(store, {n: i for i, n in image_names.items()}, fingerprints, p_match)
+    found = None
+    if missing:
+        found = stored_scores(store, {n: i for i, n in image_names.items()}, fingerprints, p_match)
     if found is not None:
         recovered = {
-            c.pair_id: found.p_match[c.pair_id] for c in kept if c.pair_id in found.p_match
+            c.pair_id: found.p_match[c.pair_id]
+            for c in kept
+            if c.pair_id in found.p_match and c.pair_id not in p_match
         }
         p_match.update(recovered)
         below = sum(1 for k in recovered if recovered[k] < threshold)
@@ -159,13 +165,11 @@ def rebuild_report(
                 else ""
             )
         )
-        missing = len(kept) - len(recovered)
-    else:
-        missing = len(kept)
+        missing -= len(recovered)
     if missing and run is not None:
         notes.append(
-            f"p(match) of {missing} kept pair(s) is not recorded: the undo log keeps only the "
-            f"removed pairs' scores and the {scorer} scorer keeps no score store. The histogram "
+            f"p(match) of {missing} kept pair(s) is not recorded (in neither the run's undo log "
+            f"record nor a score store of the {scorer} scorer): the histogram "
             "and the kept pairs near \u03c4 show only what is known, and there is no \u03c4 sweep "
             "(write --report during the run to have them all)"
         )
@@ -237,3 +241,17 @@ def summarise_models(folder: Path, images_total: int) -> MappingResult | None:
     summaries = [ModelSummary.of(rec, path) for path, rec in models]
     summaries.sort(key=lambda m: -m.registered)
     return MappingResult("unknown", tuple(summaries), images_total, Path(folder), 0.0)
+
+
+def recovered_from_run(run, kept: list[CandidatePair], p_match: dict, notes: list) -> int:
+    """Put the kept pairs' p(match) that the run recorded in its undo log into ``p_match``;
+    returns how many kept pairs are still without a score."""
+    if run is None or run.kept is None:
+        return len(kept)
+    recovered = {c.pair_id: run.kept[c.pair_id] for c in kept if c.pair_id in run.kept}
+    p_match.update(recovered)
+    notes.append(
+        f"p(match) of {len(recovered)} of {len(kept)} kept pairs from run {run.run_id}'s record "
+        "in the undo log"
+    )
+    return len(kept) - len(recovered)

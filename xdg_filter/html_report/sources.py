@@ -57,6 +57,7 @@ class Run:
     tables: tuple[str, ...]
     info: dict
     removed: dict[int, tuple[str, str, int, float | None]]  # pair_id -> names, inliers, p
+    kept: dict[int, float] | None = None  # p of the scored pairs it kept; None: not recorded
 
 
 def latest_applied_run(undo_log: Path) -> Run | None:
@@ -81,7 +82,15 @@ def latest_applied_run(undo_log: Path) -> Run | None:
                 (run_id,),
             )
         }
-    return Run(run_id, created, state, mode, tuple(json.loads(tables)), json.loads(info), removed)
+        kept = None
+        # A run logged before the kept scores were recorded has no count in its info.
+        if "kept_scores" in json.loads(info) and "run_kept" in _tables(conn):
+            kept = dict(
+                conn.execute("SELECT pair_id, p_match FROM run_kept WHERE run_id = ?", (run_id,))
+            )
+    return Run(
+        run_id, created, state, mode, tuple(json.loads(tables)), json.loads(info), removed, kept
+    )
 
 
 def count_runs(undo_log: Path) -> dict[str, int]:
