@@ -3,6 +3,7 @@
     python examples/evaluate_dev_scenes.py                        # every kind, seeds 0-2
     python examples/evaluate_dev_scenes.py --scene turntable --seed 0 --seed 1
     python examples/evaluate_dev_scenes.py --sensitivity          # the conflict scorer's table
+    python examples/evaluate_dev_scenes.py --scene duplicates --leave-out duplicates_18.png ...
 
 Each scene (``xdg_filter.demo``: the street and the tabletop kinds) is rendered, matched and
 labelled once and cached under ``--cache`` (default ``~/.cache/xdg-filter/dev-scenes``). Then
@@ -12,6 +13,9 @@ scores below tau = 0.8, each judged against the renderer's truth (``xdg_filter.d
 in several models, which is not a repair). Printed: pairs
 removed, doppelganger pairs kept, true pairs removed, the verdict and the model sizes.
 
+``--leave-out NAME`` (repeatable) drops those images from a copy of each scene's database (as
+if never photographed; the cache is untouched): what a scene is without its hardest views.
+
 ``--sensitivity`` maps the conflict scorer's first reconstruction once per scene and then
 scores it with every setting at its default and at -50 % / +50 % (one setting changed at a
 time), printing the verdict of each cell.
@@ -20,15 +24,17 @@ time), printing the verdict of each cell.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import pickle
 import shutil
+import sqlite3
 import sys
 import tempfile
 from pathlib import Path
 
 import pycolmap
 
-from xdg_filter.colmap.database import ColmapDatabase
+from xdg_filter.colmap.database import MAX_IMAGE_ID, ColmapDatabase
 from xdg_filter.demo.build import DemoScene, build_demo, neutralise_pairs, run_mapping
 from xdg_filter.demo.fold import fold_report
 from xdg_filter.demo.objects import OBJECT_KINDS, ObjectSceneOptions
@@ -66,6 +72,52 @@ def cached_scene(cache: Path, kind: str, seed: int) -> DemoScene:
     demo = build_demo(folder / "scene", options)
     record.write_bytes(pickle.dumps(demo))
     return demo
+
+
+def leave_out(demo: DemoScene, names: list[str], workdir: Path) -> DemoScene:
+    """The scene without the images ``names``: a copy of its database with their rows (image,
+    frame, keypoints, descriptors, matches, two-view geometries) deleted, and its truth without
+    them."""
+    unknown = sorted(set(names) - set(demo.images))
+    if unknown:
+        raise SystemExit(f"--leave-out: no image {unknown[0]} in {demo.database_path}")
+    folder = Path(tempfile.mkdtemp(dir=workdir))
+    database = folder / "database.db"
+    source = sqlite3.connect(f"{demo.database_path.resolve().as_uri()}?mode=ro", uri=True)
+    target = sqlite3.connect(database)
+    source.backup(target)
+    source.close()
+    marks = ",".join("?" * len(names))
+    ids = [
+        r[0] for r in target.execute(f"SELECT image_id FROM images WHERE name IN ({marks})", names)
+    ]
+    with target:
+        for image_id in ids:
+            frames = [
+                r[0]
+                for r in target.execute(
+                    "SELECT frame_id FROM frame_data WHERE data_id = ? AND sensor_type = 0",
+                    (image_id,),
+                )
+            ]
+            for frame_id in frames:
+                target.execute("DELETE FROM frame_data WHERE frame_id = ?", (frame_id,))
+                target.execute("DELETE FROM frames WHERE frame_id = ?", (frame_id,))
+            for table in ("keypoints", "descriptors", "images"):
+                target.execute(f"DELETE FROM {table} WHERE image_id = ?", (image_id,))
+            for table in ("matches", "two_view_geometries"):
+                target.execute(
+                    f"DELETE FROM {table} WHERE pair_id / {MAX_IMAGE_ID} = ? "
+                    f"OR pair_id % {MAX_IMAGE_ID} = ?",
+                    (image_id, image_id),
+                )
+    target.close()
+    return dataclasses.replace(
+        demo,
+        database_path=database,
+        images={n: truth for n, truth in demo.images.items() if n not in names},
+        pairs=[p for p in demo.pairs if p.name1 not in names and p.name2 not in names],
+    )
 
 
 def candidates_of(demo: DemoScene):
@@ -149,6 +201,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", action="append", type=int, help="default: 0, 1, 2")
     parser.add_argument("--cache", type=Path, default=DEFAULT_CACHE)
     parser.add_argument("--sensitivity", action="store_true")
+    parser.add_argument(
+        "--leave-out", action="append", default=[], metavar="NAME", help="an image to drop"
+    )
     args = parser.parse_args(argv)
     pycolmap.logging.minloglevel = 2
     rows = []
@@ -157,6 +212,9 @@ def main(argv: list[str] | None = None) -> int:
             for seed in args.seed or (0, 1, 2):
                 demo = cached_scene(args.cache, kind, seed)
                 label = {"scene": f"{kind} {seed}"}
+                if args.leave_out:
+                    demo = leave_out(demo, args.leave_out, Path(scratch))
+                    label["scene"] += f" without {len(args.leave_out)} image(s)"
                 if args.sensitivity:
                     rows.append({**label, **sensitivity_row(demo, Path(scratch))})
                 else:
