@@ -99,16 +99,6 @@ def test_malformed_score_files_give_a_documented_code_and_change_nothing(base, c
         space.close()
 
 
-corruption = st.one_of(
-    st.tuples(st.just("flip"), st.integers(100, 10**6), st.binary(min_size=1, max_size=64)),
-    st.tuples(st.just("truncate"), st.integers(0, 10**6), st.just(b"")),
-    st.tuples(
-        st.just("sql"),
-        st.integers(0, 8),
-        st.sampled_from([b"", b"\x00" * 7, b"\xff" * 48, "é".encode()]),
-    ),
-)
-
 SQL_CORRUPTIONS = [
     "UPDATE keypoints SET data = ? WHERE image_id = 1",
     "UPDATE two_view_geometries SET data = ? WHERE pair_id = "
@@ -125,7 +115,19 @@ SQL_CORRUPTIONS = [
     "UPDATE images SET name = '../../etc/' || name WHERE ? IS NOT NULL",
     "UPDATE cameras SET params = ? WHERE camera_id = 1",
     "DELETE FROM images WHERE image_id = 3 AND ? IS NOT NULL",
+    # A row header the mapper trusts: 10^9 keypoints (it allocated 24 GiB and was killed).
+    "UPDATE keypoints SET rows = 1000000000 WHERE image_id = 2 AND ? IS NOT NULL",
 ]
+
+corruption = st.one_of(
+    st.tuples(st.just("flip"), st.integers(100, 10**6), st.binary(min_size=1, max_size=64)),
+    st.tuples(st.just("truncate"), st.integers(0, 10**6), st.just(b"")),
+    st.tuples(
+        st.just("sql"),
+        st.integers(0, len(SQL_CORRUPTIONS) - 1),
+        st.sampled_from([b"", b"\x00" * 7, b"\xff" * 48, "é".encode()]),
+    ),
+)
 
 
 def corrupt(database: Path, kind: str, where: int, data: bytes) -> None:
@@ -149,13 +151,16 @@ def corrupt(database: Path, kind: str, where: int, data: bytes) -> None:
 
 
 @SETTINGS
-@given(case=corruption, scorer=st.sampled_from(["file", "geometric"]), dry=st.booleans())
+# "conflict" maps a copy of the corrupted database with pycolmap: the weight-free default.
+@given(
+    case=corruption, scorer=st.sampled_from(["file", "geometric", "conflict"]), dry=st.booleans()
+)
 def test_corrupted_databases_give_a_documented_code_and_change_nothing(base, case, scorer, dry):
     space = Workspace(base)
     try:
         corrupt(space.database, *case)
         before = space.snapshot()
-        args = ["--scores", space.scores] if scorer == "file" else ["--scorer", "geometric"]
+        args = ["--scores", space.scores] if scorer == "file" else ["--scorer", scorer]
         code, _ = run_cli(space.database, *args, "--images", space.folder,
                           *(["--dry-run"] if dry else []))  # fmt: skip
         if code != 0 or dry:
@@ -164,6 +169,23 @@ def test_corrupted_databases_give_a_documented_code_and_change_nothing(base, cas
         undo_code, _ = run_cli(space.database, "--undo")
         assert undo_code in (ExitCode.OK, ExitCode.UNDO, ExitCode.NOT_SQLITE, ExitCode.NOT_COLMAP,
                              ExitCode.DATABASE_MISSING)  # fmt: skip
+    finally:
+        space.close()
+
+
+@pytest.mark.parametrize("scorer", ["file", "conflict"])
+def test_a_database_the_mapper_would_choke_on_is_refused_before_any_edit(base, scorer, tmp_path):
+    """--then-map (and the conflict scorer's own mapping) check the rows pycolmap trusts
+    before scoring: exit 5 naming the row, nothing edited, no undo log."""
+    space = Workspace(base)
+    try:
+        corrupt(space.database, "sql", len(SQL_CORRUPTIONS) - 1, b"")
+        before = space.snapshot()
+        args = ["--scores", space.scores] if scorer == "file" else ["--scorer", scorer]
+        code, stderr = run_cli(space.database, *args, "--then-map", "--output", tmp_path / "m")
+        assert code == ExitCode.NOT_COLMAP
+        assert "the keypoints of image 2 are corrupt" in stderr
+        assert space.snapshot() == before and not undo_log_path(space.database).exists()
     finally:
         space.close()
 

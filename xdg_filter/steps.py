@@ -149,6 +149,8 @@ def list_candidates(options: FilterOptions) -> Listed:
         listing = db.list_pairs(options.min_inliers)
         image_names = db.image_names()
         note = db.note
+        if options.then_map:  # refused now, not after the edit when the mapper chokes on it
+            db.check_mappable()
     check_image_names_inside(options.images, image_names)
     return Listed(listing, image_names, note)
 

@@ -192,3 +192,45 @@ def test_geometry_keypoint_and_camera_readers_agree_with_pycolmap(synthetic):
             camera = pdb.read_camera(image.camera_id)
             assert image_cameras[image.image_id] == image.camera_id
             assert np.allclose(cameras[image.camera_id].params, camera.params)
+
+
+MAPPER_CORRUPTIONS = {
+    # what the mapper would trust: 10^9 keypoints is tens of GiB allocated, then killed
+    "keypoint rows": ("UPDATE keypoints SET rows = 1000000000 WHERE image_id = 1", "keypoints"),
+    "keypoint columns": ("UPDATE keypoints SET cols = 1000 WHERE image_id = 1", "keypoints"),
+    "keypoint rows as text": ("UPDATE keypoints SET rows = 'many' WHERE image_id = 1", "keypoints"),
+    "camera params": ("UPDATE cameras SET params = x'00' WHERE camera_id = 1", "params blob"),
+    "camera model": ("UPDATE cameras SET model = 99 WHERE camera_id = 1", "unknown model"),
+    "camera size": ("UPDATE cameras SET width = 0 WHERE camera_id = 1", "a size of 0"),
+    "image camera": ("UPDATE images SET camera_id = 99 WHERE image_id = 1", "camera 99"),
+    "inlier rows": (
+        "UPDATE two_view_geometries SET rows = 1000000000 WHERE pair_id = "
+        "(SELECT min(pair_id) FROM two_view_geometries WHERE rows > 0)",
+        "1000000000 rows",
+    ),
+    "F blob": (
+        "UPDATE two_view_geometries SET F = x'00' WHERE pair_id = "
+        "(SELECT min(pair_id) FROM two_view_geometries WHERE rows > 0)",
+        "F is a blob of 1 bytes",
+    ),
+}
+
+
+def test_a_healthy_database_is_mappable(synthetic):
+    with ColmapDatabase.open(synthetic.database, writable=False) as db:
+        db.check_mappable()
+
+
+@pytest.mark.parametrize("case", sorted(MAPPER_CORRUPTIONS))
+def test_rows_the_mapper_would_choke_on_are_refused_by_name(synthetic, case):
+    statement, message = MAPPER_CORRUPTIONS[case]
+    conn = sqlite3.connect(synthetic.database)
+    conn.execute(statement)
+    conn.commit()
+    conn.close()
+    with ColmapDatabase.open(synthetic.database, writable=False) as db:
+        db.list_pairs()  # what a filter run reads itself is still fine
+        with pytest.raises(DatabaseError, match=message) as refused:
+            db.check_mappable()
+    assert refused.value.code == ExitCode.NOT_COLMAP
+    assert str(synthetic.database) in str(refused.value)

@@ -11,6 +11,7 @@ not see each other's locks inside one process (writes were silently lost; notes 
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import sqlite3
 from collections.abc import Iterable, Iterator
@@ -212,13 +213,96 @@ class ColmapDatabase:
             )
         return PairListing(candidates, below, unverified, matched_only)
 
+    def check_mappable(self) -> None:
+        """Refuse (:class:`NotColmap`) rows that pycolmap's mapper would read and choke on.
+
+        The mapper trusts each row's declared size: a keypoints row claiming 10^9 rows makes it
+        allocate tens of GiB (the process is killed), and a camera whose params do not fit its
+        model stops it with a CHECK failure. Only the row headers are read (SQLite's
+        ``length()``, no blob is loaded), so this costs a scan, not a read of the database:
+        cameras (a known model, params of its size, positive width and height), images (a
+        camera that exists), keypoints (2, 4 or 6 float32 columns, a blob of that size) and
+        two_view_geometries (uint32 pairs; F, E, H of 9 doubles, qvec of 4, tvec of 3).
+        """
+        conn = self.connection
+        columns = set(self.columns["two_view_geometries"])
+        with self.reading():
+            cameras = conn.execute(
+                "SELECT camera_id, model, width, height, typeof(params), length(params) "
+                "FROM cameras"
+            ).fetchall()
+            orphans = conn.execute(
+                "SELECT image_id, camera_id FROM images WHERE camera_id NOT IN "
+                "(SELECT camera_id FROM cameras) LIMIT 1"
+            ).fetchall()
+            keypoints = conn.execute(
+                "SELECT image_id, rows, cols, typeof(data), length(data) FROM keypoints "
+                "WHERE typeof(rows) != 'integer' OR typeof(cols) != 'integer' OR rows < 0 "
+                "OR coalesce(length(data), 0) != rows * cols * 4 "
+                "OR (rows > 0 AND cols NOT IN (2, 4, 6)) LIMIT 1"
+            ).fetchall()
+            sized = [(c, n) for c, n in (("F", 72), ("E", 72), ("H", 72), ("qvec", 32),
+                                         ("tvec", 24)) if c in columns]  # fmt: skip
+            blobs = " OR ".join(f"coalesce(length({c}), 0) NOT IN (0, {n})" for c, n in sized)
+            lengths = ", ".join(f"coalesce(length({c}), 0)" for c, _ in sized)
+            geometries = conn.execute(
+                f"SELECT pair_id, rows, cols, coalesce(length(data), 0), {lengths} "
+                "FROM two_view_geometries "
+                "WHERE typeof(rows) != 'integer' OR typeof(cols) != 'integer' OR rows < 0 "
+                "OR (rows > 0 AND cols != 2) OR coalesce(length(data), 0) != rows * cols * 4 "
+                f"OR {blobs} LIMIT 1"
+            ).fetchall()
+        for camera_id, model, width, height, kind, size in cameras:
+            params = camera_num_params(model)
+            if params is None:
+                raise NotColmap(f"{self.path}: camera {camera_id!r} has an unknown model {model!r}")
+            if kind != "blob" or size != 8 * params:
+                raise NotColmap(
+                    f"{self.path}: camera {camera_id} ({camera_model_name(model)}) has a params "
+                    f"blob of {size} bytes where its model needs {params} doubles "
+                    f"({8 * params} bytes); the database is corrupt"
+                )
+            if not (type(width) is int and type(height) is int and width > 0 and height > 0):
+                raise NotColmap(
+                    f"{self.path}: camera {camera_id} has a size of {width!r} x {height!r}"
+                )
+        if orphans:
+            image_id, camera_id = orphans[0]
+            raise NotColmap(
+                f"{self.path}: image {image_id} names camera {camera_id!r}, which is not in the "
+                "cameras table; the database is inconsistent"
+            )
+        if keypoints:
+            image_id, rows, cols, _, size = keypoints[0]
+            raise NotColmap(
+                f"{self.path}: the keypoints of image {image_id} are corrupt ({rows!r} rows x "
+                f"{cols!r} columns declared, a blob of {size} bytes); the mapper would read "
+                "them as they claim"
+            )
+        if geometries:
+            pair_id, rows, cols, size, *others = geometries[0]
+            wrong = [
+                f"{c} is a blob of {length} bytes (needs {n})"
+                for (c, n), length in zip(sized, others, strict=True)
+                if length not in (0, n)
+            ]
+            what = "; ".join(wrong) or (
+                f"{rows!r} rows x {cols!r} columns declared, an inlier blob of {size} bytes"
+            )
+            raise NotColmap(
+                f"{self.path}: two_view_geometries pair_id {pair_id} is corrupt ({what})"
+            )
+
     def iter_two_view_geometries(
         self, pair_ids: Iterable[int] | None = None, batch: int = 10000
     ) -> Iterator[TwoViewGeometryRow]:
         """Verified inliers and stored geometry, pair by pair (all pairs with inliers if None).
 
         Streams in batches, so a database with 50 million inlier matches never sits in memory.
+        An inlier that names a keypoint its image does not have is a corrupt row
+        (:class:`NotColmap`): a flipped byte there once sized a 22 GiB array downstream.
         """
+        num_keypoints = self.keypoint_counts()
         columns = set(self.columns["two_view_geometries"])
         pose = "qvec, tvec" if {"qvec", "tvec"} <= columns else "NULL, NULL"
         query = (
@@ -241,9 +325,12 @@ class ColmapDatabase:
             while rows := self.fetch(cursor, batch):
                 for pair_id, n, cols, data, config, F, E, H, qvec, tvec in rows:  # noqa: N806
                     where = f"{self.path}: two_view_geometries pair_id {pair_id}"
+                    inliers = blob_array(data, np.uint32, (n, cols), where)
+                    if inliers is not None:
+                        check_keypoint_indices(inliers, pair_id, num_keypoints, where)
                     yield TwoViewGeometryRow(
                         pair_id=pair_id,
-                        inlier_matches=blob_array(data, np.uint32, (n, cols), where),
+                        inlier_matches=inliers,
                         config=config,
                         F=blob_array(F, np.float64, (3, 3), where),
                         E=blob_array(E, np.float64, (3, 3), where),
@@ -251,6 +338,12 @@ class ColmapDatabase:
                         qvec=blob_array(qvec, np.float64, (4,), where),
                         tvec=blob_array(tvec, np.float64, (3,), where),
                     )
+
+    def keypoint_counts(self) -> dict[int, int]:
+        """image_id -> its number of keypoints (the keypoints row's ``rows``; 0 without one)."""
+        with self.reading():
+            rows = self.connection.execute("SELECT image_id, rows FROM keypoints").fetchall()
+        return {image_id: n for image_id, n in rows if type(n) is int and n > 0}
 
     def fetch(self, cursor: sqlite3.Cursor, batch: int) -> list:
         with self.reading():
@@ -313,6 +406,50 @@ class CameraRow(NamedTuple):
     width: int
     height: int
     params: np.ndarray
+
+
+def camera_num_params(model) -> int | None:
+    """How many params COLMAP's camera model ``model`` (an id) has; None if it has none."""
+    if type(model) is not int:
+        return None
+    return _camera_models().get(model, (None, None))[1]
+
+
+def camera_model_name(model: int) -> str:
+    return _camera_models().get(model, (str(model), None))[0]
+
+
+@functools.cache
+def _camera_models() -> dict[int, tuple[str, int]]:
+    """id -> (name, number of params), from pycolmap itself (no pycolmap handle is opened)."""
+    import pycolmap
+
+    models = {}
+    for model in pycolmap.CameraModelId.__members__.values():
+        try:
+            camera = pycolmap.Camera.create_from_model_id(1, model, 1.0, 1, 1)
+        except (ValueError, RuntimeError):  # INVALID
+            continue
+        models[int(model.value)] = (model.name, len(camera.params))
+    return models
+
+
+def check_keypoint_indices(
+    inliers: np.ndarray, pair_id: int, num_keypoints: dict[int, int], where: str
+) -> None:
+    """Refuse inlier matches that name keypoints beyond their images' keypoint counts."""
+    if inliers.shape[0] == 0:
+        return
+    if inliers.shape[1] != 2:
+        raise NotColmap(f"{where}: {inliers.shape[1]} inlier columns where COLMAP writes 2")
+    for column, image_id in enumerate(divmod(pair_id, MAX_IMAGE_ID)):
+        largest = int(inliers[:, column].max())
+        have = num_keypoints.get(image_id, 0)
+        if largest >= have:
+            raise NotColmap(
+                f"{where}: an inlier match names keypoint {largest} of image {image_id}, which "
+                f"has {have} keypoints; the database is corrupt"
+            )
 
 
 def blob_array(

@@ -322,6 +322,10 @@ def map_into(
                 )
         except (RuntimeError, ValueError) as err:
             raise MappingError(f"the {mapper} mapper failed on {database}: {err}") from err
+        except MemoryError as err:  # std::bad_alloc under a memory limit
+            raise MappingError(
+                f"the {mapper} mapper ran out of memory on {database} ({err})"
+            ) from err
     seconds = time.perf_counter() - start
     summaries = [ModelSummary.of(rec, output / str(k)) for k, rec in sorted(models.items())]
     summaries.sort(key=lambda m: -m.registered)

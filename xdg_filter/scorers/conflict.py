@@ -133,6 +133,7 @@ class ConflictScorer:
             return PairScores(p_match={})
         start = time.perf_counter()
         with ColmapDatabase.open(inputs.database, writable=False) as db:
+            db.check_mappable()  # the mapper would trust a corrupt row's declared size
             inliers = {
                 row.pair_id: row.inlier_matches
                 for row in db.iter_two_view_geometries([c.pair_id for c in inputs.candidates])
