@@ -58,6 +58,8 @@ SENSITIVITY = {
     "occlusion_margin": (1.1, 1.05, 1.15),
     "max_depth": (4, 2, 6),
     "max_rounds": (3, 2, 5),
+    # A ratio above 1: -/+50 % of its margin above 1.
+    "relocalise_ratio": (1.5, 1.25, 1.75),
 }
 
 

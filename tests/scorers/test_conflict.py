@@ -17,6 +17,7 @@ from xdg_filter.scorers.conflict import (
     spectral_order,
     tree_side,
 )
+from xdg_filter.scorers.model_view import ModelView
 
 
 def _inputs(database, images=None) -> ScoringInputs:
@@ -124,3 +125,50 @@ def test_the_turntable_folded_unfiltered_maps_correctly_in_one_model_after_the_s
     )
     assert report.correct and len(report.models) == 1
     assert report.models[0].num_reg_images == len(turntable.images)
+
+
+@pytest.mark.slow
+def test_an_image_moved_to_its_twins_place_is_found_and_nothing_else(turntable, tmp_path):
+    """Re-localisation against the finished model (step 7): in the correct model of the
+    turntable (mapped without its doppelganger pairs) no image is explained better elsewhere;
+    one image moved to its twin's place (the half turn, in the model's frame) is, alone."""
+    from xdg_filter.demo.build import neutralise_pairs, run_mapping
+    from xdg_filter.demo.fold import fold_report, similarity_from_poses
+    from xdg_filter.scorers.relocalise import misplaced_images
+
+    shutil.copy(turntable.database_path, tmp_path / "database.db")
+    neutralise_pairs(tmp_path / "database.db", turntable.doppelganger_pair_ids)
+    models = run_mapping(tmp_path / "database.db", turntable.image_path, tmp_path / "sparse")
+    assert fold_report(models, turntable).correct and len(models) == 1
+    rec = models[0]
+    view = ModelView.from_reconstruction(rec)
+    inputs = _inputs(turntable.database_path)  # every verified pair, the doppelgangers too
+    with ColmapDatabase.open(turntable.database_path, writable=False) as db:
+        inliers = {r.pair_id: r.inlier_matches for r in db.iter_two_view_geometries()}
+    row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
+    inside = [c for c in inputs.candidates if c.image_id1 in row and c.image_id2 in row]
+    edges = np.array([(row[c.image_id1], row[c.image_id2]) for c in inside])
+    matches = [inliers.get(c.pair_id) for c in inside]
+    assert misplaced_images(view, edges, matches, ratio=1.5) == []
+
+    # The twin transform x -> R x + t of the world, in the model's frame.
+    names = [rec.images[int(i)].name for i in view.image_ids]
+    truth = [turntable.images[n] for n in names]
+    scale, rotation, shift = similarity_from_poses(
+        view.cam_from_world[:, :, :3],
+        np.stack([rec.images[int(i)].projection_center() for i in view.image_ids]),
+        np.stack([t.cam_from_world.rotation.matrix() for t in truth]),
+        np.stack([t.center for t in truth]),
+    )
+    R, t = turntable.copy_rotation, turntable.copy_translation
+    R_model = rotation.T @ R @ rotation
+    t_model = rotation.T @ (R @ shift + t - shift) / scale
+    moved = next(k for k, n in enumerate(names) if turntable.images[n].copy == "A")
+    pose = view.cam_from_world[moved]
+    twin = pose[:, :3] @ R_model.T
+    view.cam_from_world[moved] = np.hstack([twin, (pose[:, 3] - twin @ t_model)[:, None]])
+    # Registered there, it would observe none of the points it observes at its true place.
+    view.keypoint_point[moved] = np.full_like(view.keypoint_point[moved], -1)
+    found = misplaced_images(view, edges, matches, ratio=1.5)
+    assert [f.row for f in found] == [moved]
+    assert found[0].elsewhere >= 1.5 * found[0].support

@@ -42,6 +42,12 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
 6. **Rounds**: the pairs below tau are set aside (DEGENERATE) in the private copy, which is
    mapped again, up to ``max_rounds`` times, until a round removes nothing: a fold joined
    through several groups comes apart one layer per round (duplicates seed 0 needed two).
+7. **One image folded alone** (:mod:`xdg_filter.scorers.relocalise`), which no split can show
+   (a side needs two images, and one image's points are all shared): each image is
+   re-localised against the finished model from its pairs' 2D-3D correspondences; when a pose
+   elsewhere has at least ``relocalise_ratio`` times the support of the registered one, the
+   image's pairs get ``p = 1 - u`` as across a split (the pairs that placed it go, the unused
+   pairs that fit the better pose stay). ``relocalise_ratio=None`` turns it off.
 
 No dense image x image array: edges, tree and conflicts live on the candidate pairs.
 """
@@ -58,6 +64,7 @@ import numpy as np
 from xdg_filter.colmap.database import ColmapDatabase
 from xdg_filter.scorers.base import PairScores, ScoringInputs
 from xdg_filter.scorers.model_view import ModelView, cell_index
+from xdg_filter.scorers.relocalise import misplaced_images
 from xdg_filter.scorers.splits import maximum_spanning_tree, spectral_order, tree_side
 
 KEEP_THRESHOLD = 0.8  # the pipeline's default tau: a round sets aside what it would remove
@@ -77,7 +84,8 @@ class ConflictScorer:
 
     Settings (see the module docstring): ``min_conflict`` (0.7), ``cell`` (0.05),
     ``min_projected`` (20), ``max_splits`` (64), ``max_depth`` (4), ``occlusion_margin`` (1.1),
-    ``max_rounds`` (3); ``pair_rule`` ("used"; "conflict" is the measured alternative).
+    ``max_rounds`` (3), ``relocalise_ratio`` (1.5; step 7); ``pair_rule`` ("used"; "conflict"
+    is the measured alternative).
     ``num_threads`` is pycolmap's for the mappings (-1: all cores).
     """
 
@@ -96,6 +104,7 @@ class ConflictScorer:
         pair_rule: str = "used",
         split_measure: str = "pooled",
         max_rounds: int = 3,
+        relocalise_ratio: float | None = 1.5,
         num_threads: int = -1,
     ):
         if not 0.0 < min_conflict < 1.0:
@@ -108,6 +117,9 @@ class ConflictScorer:
             raise ValueError(f"split_measure must be 'pooled' or 'mean', got {split_measure!r}")
         if max_rounds < 1:
             raise ValueError(f"max_rounds must be >= 1, got {max_rounds}")
+        if relocalise_ratio is not None and relocalise_ratio <= 1.0:
+            raise ValueError(f"relocalise_ratio must be > 1 (or None), got {relocalise_ratio}")
+        self.relocalise_ratio = relocalise_ratio
         self.pair_rule = pair_rule
         self.split_measure = split_measure
         self.max_rounds = max_rounds
@@ -190,7 +202,7 @@ class ConflictScorer:
         """p(match) for ``pairs`` [(pair_id, image_id1, image_id2)] given pycolmap models (or
         :class:`ModelView` s)."""
         p = {pid: 1.0 for pid, _, _ in pairs}
-        judged, splits_taken = 0, []
+        judged, splits_taken, relocated = 0, [], []
         for rec in models:
             view = rec if isinstance(rec, ModelView) else ModelView.from_reconstruction(rec)
             self._cache: dict = {}
@@ -219,11 +231,28 @@ class ConflictScorer:
                         "pairs_across": int(across.sum()),
                     }
                 )
+            if self.relocalise_ratio is None:
+                continue
+            matches = [inliers.get(int(q)) for q in pair_ids]
+            for found in misplaced_images(view, edges, matches, self.relocalise_ratio):
+                # One image folded alone (step 7): its pairs as across a split of its own.
+                own = np.flatnonzero((edges[:, 0] == found.row) | (edges[:, 1] == found.row))
+                for k in own.tolist():
+                    p[int(pair_ids[k])] = min(p[int(pair_ids[k])], float(1.0 - used[k]))
+                relocated.append(
+                    {
+                        "image_id": int(view.image_ids[found.row]),
+                        "support": found.support,
+                        "elsewhere": found.elsewhere,
+                        "pairs": len(own),
+                    }
+                )
         details = {
             "models": len(models),
             "pairs_judged": judged,
             "pairs_not_judged_kept": len(pairs) - judged,
             "splits": splits_taken,
+            "misplaced_images": relocated,
         }
         return p, details
 
@@ -383,11 +412,13 @@ def looked_at(details: dict, num_pairs: int) -> str:
     """One line for the summary: what the scorer looked at, and what it kept unjudged."""
     rounds = details["rounds"]
     cut = sum(len(r["splits"]) for r in rounds)
+    moved = sum(len(r.get("misplaced_images", [])) for r in rounds)
     return (
         f"{len(rounds)} mapping round(s) of a private copy ({details['mapping_seconds']:.0f} s), "
         f"first: {rounds[0]['models']} model(s); judged {details['pairs_judged']} of {num_pairs} "
         f"pairs, kept {details['pairs_not_judged_kept']} it could not judge (an image not "
         f"registered, or the two in different models); {cut} split(s) cut"
+        + (f", {moved} image(s) explained better elsewhere" if moved else "")
     )
 
 

@@ -6,6 +6,7 @@ Image rows are 0..N-1; observations are stored image by image (row k observes
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,6 +26,9 @@ class ModelView:
     xyz: np.ndarray  # (P, 3)
     keypoint_point: dict  # image row -> (num_keypoints,) dense point index or -1
     starts: np.ndarray  # (N + 1,): image row k observes obs[starts[k]:starts[k + 1]]
+    # image row -> (num_keypoints, 2) every keypoint's position, read on first use (None: no
+    # source, as for a view built from arrays)
+    keypoint_source: Callable[[int], np.ndarray] | None = None
 
     @classmethod
     def from_reconstruction(cls, rec) -> ModelView:
@@ -61,6 +65,9 @@ class ModelView:
             xyz=xyz,
             keypoint_point=keypoint_point,
             starts=np.concatenate([[0], np.cumsum([len(o) for o in obs_point])]),
+            keypoint_source=lambda k: np.array(
+                [q.xy for q in rec.images[int(image_ids[k])].points2D], dtype=np.float64
+            ).reshape(-1, 2),
         )
 
     @property

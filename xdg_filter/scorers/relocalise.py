@@ -1,0 +1,98 @@
+"""Re-localising each image against the finished model: registered where it is best explained?
+
+The incremental mapper registers an image once, against the model as it stands at that moment,
+and never moves it again (bundle adjustment only refines). An image of a doppelganger surface
+that is registered before its true surroundings are reconstructed stays at its twin's place,
+even when the finished model explains it far better elsewhere. A fold of one image is invisible
+to the split test (:mod:`xdg_filter.scorers.conflict`): a side needs two images, and one image's
+3D points are all shared with the rest, so nothing of it is unique.
+
+For image ``j``: every inlier match of its candidate pairs to a registered image whose keypoint
+is a 3D point gives a 2D-3D correspondence. The *support* of a pose is the number of them it
+reprojects within ``max_error`` pixels (the mapper's own ``abs_pose_max_error``, 12). The
+current pose's support is counted; pycolmap's LO-RANSAC absolute pose (then refined) finds the
+best-supported pose over all of them. ``j`` is *misplaced* when that pose has at least ``ratio``
+times the current support: the same evidence the mapper weighs, only complete. A correctly
+placed image finds its own pose back (support equal to within a few correspondences), so no
+distance threshold is needed. Only an image whose own observations are at most ``1 / (1 +
+ratio)`` of its correspondences can pass, so only those are re-localised, and only their
+keypoint positions are read (cheap on large models).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from xdg_filter.scorers.model_view import ModelView
+
+
+@dataclass(frozen=True)
+class Relocated:
+    row: int  # image row of the model
+    correspondences: int
+    support: int  # correspondences within max_error at the registered pose
+    elsewhere: int  # at the best pose LO-RANSAC finds
+
+
+def correspondences(view: ModelView, row: int, edges: np.ndarray, matches: list) -> np.ndarray:
+    """(K, 2) distinct (keypoint of ``row``, 3D point) pairs from its pairs' inliers: every
+    inlier whose other keypoint is a 3D point of the model."""
+    found = []
+    for k in np.flatnonzero((edges[:, 0] == row) | (edges[:, 1] == row)).tolist():
+        m = matches[k]
+        if m is None or len(m) == 0:
+            continue
+        a, b = edges[k]
+        mine, theirs = (m[:, 0], m[:, 1]) if a == row else (m[:, 1], m[:, 0])
+        their_points = view.keypoint_point[b if a == row else a]
+        ok = (theirs < len(their_points)) & (mine < len(view.keypoint_point[row]))
+        ids = np.full(len(theirs), -1, dtype=np.int64)
+        ids[ok] = their_points[theirs[ok]]
+        keep = ids >= 0
+        found.append(np.stack([mine[keep].astype(np.int64), ids[keep]], 1))
+    if not found:
+        return np.zeros((0, 2), dtype=np.int64)
+    return np.unique(np.concatenate(found), axis=0)
+
+
+def support(view: ModelView, row: int, xy: np.ndarray, xyz: np.ndarray, max_error: float) -> int:
+    """How many of the correspondences the registered pose of ``row`` reprojects within
+    ``max_error`` pixels."""
+    projected, _ = view.project(row, xyz)
+    error = np.linalg.norm(projected - xy, axis=1)
+    return int(np.sum(np.nan_to_num(error, nan=np.inf) <= max_error))
+
+
+def misplaced_images(
+    view: ModelView, edges: np.ndarray, matches: list, ratio: float, max_error: float = 12.0
+) -> list[Relocated]:
+    """The images the finished model explains at least ``ratio`` times better elsewhere."""
+    import pycolmap
+
+    if view.keypoint_source is None:
+        return []
+    options = pycolmap.AbsolutePoseEstimationOptions()
+    options.ransac.max_error = max_error
+    found = []
+    for row in range(view.num_images):
+        pairs = correspondences(view, row, edges, matches)
+        if len(pairs) < 6:
+            continue
+        # The correspondences the image itself observes fit its pose (the mapper made them):
+        # when they alone leave no room for ratio times more elsewhere, skip the RANSAC.
+        observed = int(np.sum(view.keypoint_point[row][pairs[:, 0]] == pairs[:, 1]))
+        if observed * (1 + ratio) > len(pairs):
+            continue
+        xy, xyz = view.keypoint_source(row)[pairs[:, 0]], view.xyz[pairs[:, 1]]
+        here = support(view, row, xy, xyz, max_error)
+        if here * (1 + ratio) > len(pairs):
+            continue
+        result = pycolmap.estimate_and_refine_absolute_pose(xy, xyz, view.cameras[row], options)
+        if result is None:
+            continue
+        elsewhere = int(result["num_inliers"])
+        if elsewhere >= ratio * max(here, 1):
+            found.append(Relocated(row, len(pairs), here, elsewhere))
+    return found
