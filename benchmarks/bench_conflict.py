@@ -69,6 +69,9 @@ def synthetic_view(num_images: int, num_pairs: int):
         keypoint_point=keypoint_point,
         starts=np.concatenate([[0], np.cumsum(counts)]),
     )
+    # Every keypoint is an observation here, so step 7 (re-localisation) reads the correspondences
+    # of every image and re-localises none (each fits its pose): its cost without its RANSACs.
+    view.keypoint_source = lambda row: view.obs_xy[view.observations(row)]
     window = int(np.ceil(num_pairs / num_images))
     pairs, inliers = [], {}
     for i in range(num_images):

@@ -36,11 +36,22 @@ class Relocated:
     elsewhere: int  # at the best pose LO-RANSAC finds
 
 
-def correspondences(view: ModelView, row: int, edges: np.ndarray, matches: list) -> np.ndarray:
-    """(K, 2) distinct (keypoint of ``row``, 3D point) pairs from its pairs' inliers: every
-    inlier whose other keypoint is a 3D point of the model."""
+def incident_edges(num_images: int, edges: np.ndarray) -> list[np.ndarray]:
+    """Per image row, the indices of the edges that touch it (one sort, not one scan each)."""
+    ends = np.concatenate([edges[:, 0], edges[:, 1]]).astype(np.int64)
+    index = np.concatenate([np.arange(len(edges))] * 2)
+    order = np.argsort(ends, kind="stable")
+    bounds = np.searchsorted(ends[order], np.arange(num_images + 1))
+    return [index[order[bounds[r] : bounds[r + 1]]] for r in range(num_images)]
+
+
+def correspondences(
+    view: ModelView, row: int, edges: np.ndarray, matches: list, incident: np.ndarray
+) -> np.ndarray:
+    """(K, 2) distinct (keypoint of ``row``, 3D point) pairs from the inliers of its pairs
+    (``incident``: their edge indices): every inlier whose other keypoint is a 3D point."""
     found = []
-    for k in np.flatnonzero((edges[:, 0] == row) | (edges[:, 1] == row)).tolist():
+    for k in incident.tolist():
         m = matches[k]
         if m is None or len(m) == 0:
             continue
@@ -76,8 +87,9 @@ def misplaced_images(
     options = pycolmap.AbsolutePoseEstimationOptions()
     options.ransac.max_error = max_error
     found = []
+    incident = incident_edges(view.num_images, edges)
     for row in range(view.num_images):
-        pairs = correspondences(view, row, edges, matches)
+        pairs = correspondences(view, row, edges, matches, incident[row])
         if len(pairs) < 6:
             continue
         # The correspondences the image itself observes fit its pose (the mapper made them):
