@@ -12,11 +12,12 @@ is a 3D point gives a 2D-3D correspondence. The *support* of a pose is the numbe
 reprojects within ``max_error`` pixels (the mapper's own ``abs_pose_max_error``, 12). The
 current pose's support is counted; pycolmap's LO-RANSAC absolute pose (then refined) finds the
 best-supported pose over all of them. ``j`` is *misplaced* when that pose has at least ``ratio``
-times the current support: the same evidence the mapper weighs, only complete. A correctly
-placed image finds its own pose back (support equal to within a few correspondences), so no
-distance threshold is needed. Only an image whose own observations are at most ``1 / (1 +
-ratio)`` of its correspondences can pass, so only those are re-localised, and only their
-keypoint positions are read (cheap on large models).
+times the current support and at least the 30 correspondences the mapper registers an image on:
+the same evidence the mapper weighs, only complete. A correctly placed image finds its own
+pose back (support equal to within a few correspondences), so no distance threshold is needed.
+Only an image whose own observations are at most ``1 / (1 + ratio)`` of its correspondences can
+pass, so only those are re-localised, and only their keypoint positions are read (cheap on
+large models).
 """
 
 from __future__ import annotations
@@ -77,9 +78,16 @@ def support(view: ModelView, row: int, xy: np.ndarray, xyz: np.ndarray, max_erro
 
 
 def misplaced_images(
-    view: ModelView, edges: np.ndarray, matches: list, ratio: float, max_error: float = 12.0
+    view: ModelView,
+    edges: np.ndarray,
+    matches: list,
+    ratio: float,
+    max_error: float = 12.0,
+    min_inliers: int = 30,
 ) -> list[Relocated]:
-    """The images the finished model explains at least ``ratio`` times better elsewhere."""
+    """The images the finished model explains at least ``ratio`` times better elsewhere, by at
+    least ``min_inliers`` correspondences there (the mapper's ``abs_pose_min_num_inliers``: the
+    least it registers an image on)."""
     import pycolmap
 
     if view.keypoint_source is None:
@@ -90,7 +98,7 @@ def misplaced_images(
     incident = incident_edges(view.num_images, edges)
     for row in range(view.num_images):
         pairs = correspondences(view, row, edges, matches, incident[row])
-        if len(pairs) < 6:
+        if len(pairs) < min_inliers:
             continue
         # The correspondences the image itself observes fit its pose (the mapper made them):
         # when they alone leave no room for ratio times more elsewhere, skip the RANSAC.
@@ -105,6 +113,6 @@ def misplaced_images(
         if result is None:
             continue
         elsewhere = int(result["num_inliers"])
-        if elsewhere >= ratio * max(here, 1):
+        if elsewhere >= max(ratio * here, min_inliers):
             found.append(Relocated(row, len(pairs), here, elsewhere))
     return found
