@@ -66,7 +66,10 @@ def correspondences(
         found.append(np.stack([mine[keep].astype(np.int64), ids[keep]], 1))
     if not found:
         return np.zeros((0, 2), dtype=np.int64)
-    return np.unique(np.concatenate(found), axis=0)
+    both = np.concatenate(found)
+    # One int64 key per (keypoint, point): a 1-D unique, several times faster than axis=0.
+    keys = np.unique(both[:, 0] * len(view.xyz) + both[:, 1])
+    return np.stack(np.divmod(keys, len(view.xyz)), 1)
 
 
 def support(view: ModelView, row: int, xy: np.ndarray, xyz: np.ndarray, max_error: float) -> int:
