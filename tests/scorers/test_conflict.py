@@ -172,3 +172,21 @@ def test_an_image_moved_to_its_twins_place_is_found_and_nothing_else(turntable, 
     found = misplaced_images(view, edges, matches, ratio=1.5)
     assert [f.row for f in found] == [moved]
     assert found[0].elsewhere >= 1.5 * found[0].support
+
+
+def test_the_evidence_line_counts_the_images_explained_better_elsewhere():
+    from xdg_filter.scorers.conflict import looked_at
+
+    rounds = [
+        {"models": 1, "splits": [], "misplaced_images": [{"image_id": 4}]},
+        {"models": 1, "splits": [], "misplaced_images": []},
+    ]
+    details = {
+        "rounds": rounds,
+        "mapping_seconds": 7.0,
+        "pairs_judged": 9,
+        "pairs_not_judged_kept": 1,
+    }
+    assert "1 image(s) explained better elsewhere" in looked_at(details, 10)
+    rounds[0]["misplaced_images"] = []
+    assert "elsewhere" not in looked_at(details, 10)
