@@ -203,6 +203,7 @@ MAPPER_CORRUPTIONS = {
     "camera model": ("UPDATE cameras SET model = 99 WHERE camera_id = 1", "unknown model"),
     "camera size": ("UPDATE cameras SET width = 0 WHERE camera_id = 1", "a size of 0"),
     "image camera": ("UPDATE images SET camera_id = 99 WHERE image_id = 1", "camera 99"),
+    "image frame": ("UPDATE frame_data SET data_id = 999 WHERE data_id = 1", "no frame"),
     "inlier rows": (
         "UPDATE two_view_geometries SET rows = 1000000000 WHERE pair_id = "
         "(SELECT min(pair_id) FROM two_view_geometries WHERE rows > 0)",

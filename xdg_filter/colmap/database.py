@@ -221,7 +221,8 @@ class ColmapDatabase:
         model stops it with a CHECK failure. Only the row headers are read (SQLite's
         ``length()``, no blob is loaded), so this costs a scan, not a read of the database:
         cameras (a known model, params of its size, positive width and height), images (a
-        camera that exists), keypoints (2, 4 or 6 float32 columns, a blob of that size) and
+        camera that exists, a frame where the database has frames), keypoints (2, 4 or 6
+        float32 columns, a blob of that size) and
         two_view_geometries (uint32 pairs; F, E, H of 9 doubles, qvec of 4, tvec of 3).
         """
         conn = self.connection
@@ -235,6 +236,15 @@ class ColmapDatabase:
                 "SELECT image_id, camera_id FROM images WHERE camera_id NOT IN "
                 "(SELECT camera_id FROM cameras) LIMIT 1"
             ).fetchall()
+            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master")}
+            frameless = []
+            if "frame_data" in tables and conn.execute("SELECT 1 FROM frame_data").fetchone():
+                # COLMAP 4 gives every image a frame (a 3.x database has no frames yet, and
+                # pycolmap makes them); an image without one stops the mapper.
+                frameless = conn.execute(
+                    "SELECT image_id FROM images WHERE image_id NOT IN "
+                    "(SELECT data_id FROM frame_data WHERE sensor_type = 0) LIMIT 1"
+                ).fetchall()
             keypoints = conn.execute(
                 "SELECT image_id, rows, cols, typeof(data), length(data) FROM keypoints "
                 "WHERE typeof(rows) != 'integer' OR typeof(cols) != 'integer' OR rows < 0 "
@@ -271,6 +281,11 @@ class ColmapDatabase:
             raise NotColmap(
                 f"{self.path}: image {image_id} names camera {camera_id!r}, which is not in the "
                 "cameras table; the database is inconsistent"
+            )
+        if frameless:
+            raise NotColmap(
+                f"{self.path}: image {frameless[0][0]} has no frame in frame_data (COLMAP 4 "
+                "gives every image one); the database is inconsistent"
             )
         if keypoints:
             image_id, rows, cols, _, size = keypoints[0]

@@ -62,6 +62,7 @@ from pathlib import Path
 import numpy as np
 
 from xdg_filter.colmap.database import ColmapDatabase
+from xdg_filter.errors import MappingError
 from xdg_filter.scorers.base import PairScores, ScoringInputs
 from xdg_filter.scorers.model_view import ModelView, cell_index
 from xdg_filter.scorers.relocalise import misplaced_images
@@ -179,9 +180,15 @@ class ConflictScorer:
                 if index == 0 and first is not None:
                     models, seconds = first
                 else:
-                    models, seconds = reconstruct(
-                        copy, images, Path(scratch) / f"s{index}", self, num_images
-                    )
+                    try:
+                        models, seconds = reconstruct(
+                            copy, images, Path(scratch) / f"s{index}", self, num_images
+                        )
+                    except MappingError as err:
+                        raise MappingError(
+                            f"{database}: the conflict scorer's mapping of a private copy failed "
+                            f"(nothing was edited): {err}"
+                        ) from err
                 details["mapping_seconds"] += seconds
                 alive = [pair for pair in pairs if p[pair[0]] >= KEEP_THRESHOLD]
                 scores, found = self.score_models(models, alive, inliers)
