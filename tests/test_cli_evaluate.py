@@ -29,6 +29,18 @@ def test_sweep_reports_each_threshold_and_edits_nothing(synthetic, scores_file):
     assert file_hash(synthetic.database) == before
 
 
+def test_sweep_with_a_report_prints_the_sweep_the_page_draws(synthetic, scores_file, tmp_path):
+    before = file_hash(synthetic.database)
+    code, out = xdg_json(
+        synthetic.database, "--scores", scores_file, "--sweep", "--report", tmp_path / "report"
+    )
+    assert code == 0 and file_hash(synthetic.database) == before
+    rows = {round(r["tau"], 2): r for r in out["sweep"]}
+    assert rows[0.8]["removed"] == 4 and rows[0.8]["component_sizes"] == [8, 8]
+    html = (tmp_path / "report" / "index.html").read_text(encoding="utf-8")
+    assert "\u03c4 sweep" in html and "would remove" in html
+
+
 def test_sweep_cannot_be_combined_with_mapping(synthetic, scores_file):
     assert (
         xdg(synthetic.database, "--scores", scores_file, "--sweep", "--then-map").exit_code

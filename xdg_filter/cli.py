@@ -311,7 +311,8 @@ def sweep_handler(options: FilterOptions, make, *, quiet: bool, as_json: bool) -
         from xdg_filter.html_report import sweep_of_report
 
         report = run(dataclasses.replace(options, dry_run=True, then_map=False), make)
-        scorer_name, rows = report.scorer, sweep_of_report(report)
+        rows = report.sweep_rows if report.sweep_rows is not None else sweep_of_report(report)
+        scorer_name = report.scorer
     else:
         scorer_name, rows = sweep(options, make)
     if not quiet:

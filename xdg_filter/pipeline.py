@@ -131,8 +131,9 @@ def write_html_report(report: Report, images: Path | None, folder: Path) -> None
     from xdg_filter.html_report import sweep_of_report, write_report
 
     report.outputs["report"] = str(folder / "index.html")
+    report.sweep_rows = sweep_of_report(report)
     try:
-        write_report(report, images, folder, sweep_rows=sweep_of_report(report))
+        write_report(report, images, folder, sweep_rows=report.sweep_rows)
     except OSError as err:
         del report.outputs["report"]
         report.warnings.append(f"the HTML report could not be written to {folder}: {err}")

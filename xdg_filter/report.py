@@ -38,6 +38,7 @@ class Report:
     scorer_note: str = ""
     scorer_details: dict = field(default_factory=dict)
     mapping_error: str | None = None  # the mapper failed after the edit (exit code 12)
+    sweep_rows: list | None = None  # the tau sweep the HTML report drew (computed once)
 
     @property
     def kept(self) -> int:
