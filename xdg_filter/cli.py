@@ -307,12 +307,10 @@ def filter_handler(options: FilterOptions, make, *, quiet: bool, as_json: bool) 
 
 def sweep_handler(options: FilterOptions, make, *, quiet: bool, as_json: bool) -> None:
     if options.report is not None:
-        # One scoring pass serves the table and the HTML report (a dry run: nothing edited).
-        from xdg_filter.html_report import sweep_of_report
-
+        # One scoring pass serves the table and the HTML report (a dry run: nothing edited);
+        # the run keeps the sweep its report drew.
         report = run(dataclasses.replace(options, dry_run=True, then_map=False), make)
-        rows = report.sweep_rows if report.sweep_rows is not None else sweep_of_report(report)
-        scorer_name = report.scorer
+        scorer_name, rows = report.scorer, report.sweep_rows
     else:
         scorer_name, rows = sweep(options, make)
     if not quiet:

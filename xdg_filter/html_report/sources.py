@@ -82,15 +82,14 @@ def latest_applied_run(undo_log: Path) -> Run | None:
                 (run_id,),
             )
         }
+        info = json.loads(info)
         kept = None
         # A run logged before the kept scores were recorded has no count in its info.
-        if "kept_scores" in json.loads(info) and "run_kept" in _tables(conn):
+        if "kept_scores" in info and "run_kept" in _tables(conn):
             kept = dict(
                 conn.execute("SELECT pair_id, p_match FROM run_kept WHERE run_id = ?", (run_id,))
             )
-    return Run(
-        run_id, created, state, mode, tuple(json.loads(tables)), json.loads(info), removed, kept
-    )
+    return Run(run_id, created, state, mode, tuple(json.loads(tables)), info, removed, kept)
 
 
 def count_runs(undo_log: Path) -> dict[str, int]:

@@ -243,15 +243,14 @@ class ConflictScorer:
             matches = [inliers.get(int(q)) for q in pair_ids]
             for found in misplaced_images(view, edges, matches, self.relocalise_ratio):
                 # One image folded alone (step 7): its pairs as across a split of its own.
-                own = np.flatnonzero((edges[:, 0] == found.row) | (edges[:, 1] == found.row))
-                for k in own.tolist():
+                for k in found.edges.tolist():
                     p[int(pair_ids[k])] = min(p[int(pair_ids[k])], float(1.0 - used[k]))
                 relocated.append(
                     {
                         "image_id": int(view.image_ids[found.row]),
                         "support": found.support,
                         "elsewhere": found.elsewhere,
-                        "pairs": len(own),
+                        "pairs": len(found.edges),
                     }
                 )
         details = {

@@ -35,6 +35,7 @@ class Relocated:
     correspondences: int
     support: int  # correspondences within max_error at the registered pose
     elsewhere: int  # at the best pose LO-RANSAC finds
+    edges: np.ndarray  # indices of the image's edges (its candidate pairs in the model)
 
 
 def incident_edges(num_images: int, edges: np.ndarray) -> list[np.ndarray]:
@@ -117,5 +118,5 @@ def misplaced_images(
             continue
         elsewhere = int(result["num_inliers"])
         if elsewhere >= max(ratio * here, min_inliers):
-            found.append(Relocated(row, len(pairs), here, elsewhere))
+            found.append(Relocated(row, len(pairs), here, elsewhere, incident[row]))
     return found

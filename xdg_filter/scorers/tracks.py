@@ -65,7 +65,7 @@ def read_match_graph(database: ColmapDatabase, candidates: Sequence[CandidatePai
     size = np.zeros(image_ids.size, dtype=np.int64)
     for row in database.iter_two_view_geometries(pair_ids.tolist()):
         matches = row.inlier_matches
-        if matches is None or matches.shape[1] < 2 or matches.shape[0] == 0:
+        if matches is None or matches.shape[0] == 0:  # two columns: checked on read
             continue
         k = position[row.pair_id]
         counts[k] = matches.shape[0]
