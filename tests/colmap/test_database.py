@@ -235,3 +235,33 @@ def test_rows_the_mapper_would_choke_on_are_refused_by_name(synthetic, case):
             db.check_mappable()
     assert refused.value.code == ExitCode.NOT_COLMAP
     assert str(synthetic.database) in str(refused.value)
+
+
+@pytest.mark.parametrize("column", [0, 1])
+def test_an_inlier_naming_a_keypoint_its_image_lacks_is_refused_on_read(synthetic, column):
+    """A flipped byte there once sized a 22 GiB array in the geometric scorer."""
+    import numpy as np
+
+    conn = sqlite3.connect(synthetic.database)
+    pair_id, rows, cols, data = conn.execute(
+        "SELECT pair_id, rows, cols, data FROM two_view_geometries WHERE rows > 0 "
+        "ORDER BY pair_id LIMIT 1"
+    ).fetchone()
+    inliers = np.frombuffer(data, np.uint32).reshape(rows, cols).copy()
+    inliers[0, column] = 3_000_000_000
+    conn.execute(
+        "UPDATE two_view_geometries SET data = ? WHERE pair_id = ?", (inliers.tobytes(), pair_id)
+    )
+    conn.commit()
+    conn.close()
+    image_id = divmod(pair_id, 2147483647)[column]
+    with ColmapDatabase.open(synthetic.database, writable=False) as db:
+        with pytest.raises(DatabaseError, match=f"keypoint 3000000000 of image {image_id}"):
+            list(db.iter_two_view_geometries())
+    result = subprocess.run(
+        [sys.executable, "-m", "xdg_filter", str(synthetic.database), "--scorer", "geometric"],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == ExitCode.NOT_COLMAP, result.stderr
+    assert "Traceback" not in result.stderr

@@ -190,3 +190,9 @@ def test_the_evidence_line_counts_the_images_explained_better_elsewhere():
     assert "1 image(s) explained better elsewhere" in looked_at(details, 10)
     rounds[0]["misplaced_images"] = []
     assert "elsewhere" not in looked_at(details, 10)
+
+
+def test_a_relocalise_ratio_of_one_or_less_is_refused():
+    with pytest.raises(ValueError, match="relocalise_ratio must be > 1"):
+        ConflictScorer(relocalise_ratio=1.0)
+    assert ConflictScorer(relocalise_ratio=None).relocalise_ratio is None
