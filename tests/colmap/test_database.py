@@ -255,9 +255,9 @@ def test_an_inlier_naming_a_keypoint_its_image_lacks_is_refused_on_read(syntheti
     conn.commit()
     conn.close()
     image_id = divmod(pair_id, 2147483647)[column]
-    with ColmapDatabase.open(synthetic.database, writable=False) as db:
-        with pytest.raises(DatabaseError, match=f"keypoint 3000000000 of image {image_id}"):
-            list(db.iter_two_view_geometries())
+    refused = pytest.raises(DatabaseError, match=f"keypoint 3000000000 of image {image_id}")
+    with ColmapDatabase.open(synthetic.database, writable=False) as db, refused:
+        list(db.iter_two_view_geometries())
     result = subprocess.run(
         [sys.executable, "-m", "xdg_filter", str(synthetic.database), "--scorer", "geometric"],
         capture_output=True,
