@@ -2,6 +2,7 @@
 
     python benchmarks/bench_conflict.py                          # 10,000 images, 1,000,000 pairs
     python benchmarks/bench_conflict.py --images 1000 --pairs 100000          # a tenth
+    python benchmarks/bench_conflict.py --baseline     # and each size without the pair cuts
 
 pycolmap cannot map 10,000 images on a 2-core machine in a benchmark's time (its synthetic
 dataset generator alone took 103 s for 1,000 images), so the scorer's own part is measured on a
@@ -9,8 +10,10 @@ synthetic first reconstruction built in numpy (:class:`~xdg_filter.scorers.confl
 cameras along a walk facing a wall of 3D points, each camera observing the points within its
 view, every image paired with its next ``pairs / images`` images, inliers = the points a pair
 shares. No fold: every candidate split is evaluated and none is taken (the search is the cost;
-a taken split only adds a search on each side). Each size runs in a fresh process, so its peak
-memory (ru_maxrss) is its own; a tenth-size run in the same call shows how it grows. The share
+a taken split only adds a search on each side), then step 8 (each pair's inliers against the
+model's two poses: every pair agrees with them here, so none is contradicted). Each size runs
+in a fresh process, so its peak memory (ru_maxrss) is its own; a tenth-size run in the same
+call shows how it grows. The share
 spent in mapping is measured on real scenes in the README's scene table (``details`` of the
 scorer: ``mapping_seconds`` against ``seconds``).
 """
@@ -37,7 +40,9 @@ def synthetic_view(num_images: int, num_pairs: int):
 
     from xdg_filter.scorers.conflict import ModelView
 
-    camera = pycolmap.Camera.create(1, pycolmap.CameraModelId.PINHOLE, 500.0, 1000, 1000)
+    camera = pycolmap.Camera.create_from_model_id(
+        1, pycolmap.CameraModelId.PINHOLE, 500.0, 1000, 1000
+    )
     centers = np.arange(num_images) * CAMERA_SPACING
     num_points = int((centers[-1] + 2 * VIEW_HALF_WIDTH) / POINT_SPACING) + 1
     px = np.arange(num_points) * POINT_SPACING - VIEW_HALF_WIDTH
@@ -85,24 +90,37 @@ def synthetic_view(num_images: int, num_pairs: int):
     return view, pairs, inliers
 
 
-def measure(num_images: int, num_pairs: int) -> dict:
+# The search without the parts between two tree edges (``pair_cuts=0``): the baseline that
+# shows what those candidates cost, in the same run.
+SEARCHES = {"default": {}, "without pair cuts": {"pair_cuts": 0}}
+
+
+def measure(num_images: int, num_pairs: int, search: str) -> dict:
     from xdg_filter.scorers.conflict import ConflictScorer
 
     start = time.perf_counter()
     view, pairs, inliers = synthetic_view(num_images, num_pairs)
     built = time.perf_counter() - start
+    scorer = ConflictScorer(**SEARCHES[search])
     start = time.perf_counter()
-    p, details = ConflictScorer().score_models([view], pairs, inliers)
+    p, details = scorer.score_models([view], pairs, inliers)
+    # Step 8 runs once, on the last round's model (score_rounds): here on the same view.
+    step8 = time.perf_counter()
+    contradicted = scorer.contradicted([view], pairs, inliers)
     seconds = time.perf_counter() - start
+    step8 = time.perf_counter() - step8
     return {
+        "search": search,
         "images": num_images,
         "pairs": len(pairs),
         "observations": int(view.obs_point.size),
         "build s": round(built, 1),
         "score s": round(seconds, 1),
+        "of it step 8 s": round(step8, 1),
         "peak GiB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
         "splits taken": len(details["splits"]),
         "kept": sum(v == 1.0 for v in p.values()),
+        "contradicted": sum(v < scorer.contradicted_share for v in contradicted.values()),
     }
 
 
@@ -110,29 +128,44 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=int, default=10000)
     parser.add_argument("--pairs", type=int, default=1000000)
-    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--baseline",
+        action="store_true",
+        help="also run each size without the pair cuts (the search before them)",
+    )
+    parser.add_argument("--child", choices=list(SEARCHES), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        print(json.dumps(measure(args.images, args.pairs)))
+        print(json.dumps(measure(args.images, args.pairs, args.child)))
         return 0
     rows = []
+    searches = list(SEARCHES) if args.baseline else ["default"]
     for images, pairs in ((args.images // 10, args.pairs // 10), (args.images, args.pairs)):
-        out = subprocess.run(
-            [sys.executable, __file__, "--child", "--images", str(images), "--pairs", str(pairs)],
-            capture_output=True,
-            text=True,
-            check=True,
-        )
-        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-        print(json.dumps(rows[-1]), file=sys.stderr)
+        for search in searches:
+            out = subprocess.run(
+                [sys.executable, __file__, "--child", search]
+                + ["--images", str(images), "--pairs", str(pairs)],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+            print(json.dumps(rows[-1]), file=sys.stderr)
     keys = list(rows[0])
     print("| " + " | ".join(keys) + " |")
     print("|" + "---|" * len(keys))
     for row in rows:
         print("| " + " | ".join(str(row[k]) for k in keys) + " |")
-    if len(rows) == 2:
-        ratio = rows[1]["score s"] / max(rows[0]["score s"], 1e-9)
-        print(f"\nscore time ratio (full / tenth): {ratio:.1f}")
+    default = [row for row in rows if row["search"] == "default"]
+    ratio = default[1]["score s"] / max(default[0]["score s"], 1e-9)
+    print(f"\nscore time ratio (full / tenth): {ratio:.1f}")
+    for small, full in zip(rows[: len(searches)], rows[len(searches) :], strict=True):
+        if small["search"] != "default":
+            print(
+                f"default / {small['search']}: "
+                f"{default[0]['score s'] / max(small['score s'], 1e-9):.2f} (tenth), "
+                f"{default[1]['score s'] / max(full['score s'], 1e-9):.2f} (full)"
+            )
     return 0
 
 

@@ -11,7 +11,8 @@ per scene: the unfiltered mapping, and per scorer the mapping after removing the
 scores below tau = 0.8, each judged against the renderer's truth (``xdg_filter.demo.fold``:
 *correct*: one model, every camera where it was rendered; *split*: every camera right, but
 in several models, which is not a repair). Printed: pairs
-removed, doppelganger pairs kept, true pairs removed, the verdict and the model sizes.
+removed, doppelganger pairs kept, true pairs removed (half their inliers true or more) and,
+of those, the ones with four fifths or more true (not mixed), the verdict and the model sizes.
 
 ``--leave-out NAME`` (repeatable) drops those images from a copy of each scene's database (as
 if never photographed; the cache is untouched): what a scene is without its hardest views.
@@ -56,10 +57,13 @@ SENSITIVITY = {
     "cell": (0.05, 0.025, 0.075),
     "min_projected": (20, 10, 30),
     "occlusion_margin": (1.1, 1.05, 1.15),
+    "pair_cuts": (8, 4, 12),
     "max_depth": (4, 2, 6),
     "max_rounds": (3, 2, 5),
     # A ratio above 1: -/+50 % of its margin above 1.
     "relocalise_ratio": (1.5, 1.25, 1.75),
+    "transfer_error": (4.0, 2.0, 6.0),
+    "contradicted_share": (0.5, 0.25, 0.75),
 }
 
 
@@ -140,10 +144,13 @@ def judge(demo: DemoScene, removed: list[int], workdir: Path) -> dict:
     neutralise_pairs(database, removed)
     report = fold_report(run_mapping(database, demo.image_path, folder / "sparse"), demo)
     doppelgangers = set(demo.doppelganger_pair_ids)
+    true_share = {pair.pair_id: pair.true_inlier_ratio for pair in demo.pairs}
     return {
         "removed": len(removed),
         "dg kept": f"{len(doppelgangers - set(removed))}/{len(doppelgangers)}",
         "true removed": len(set(removed) - doppelgangers),
+        # of those, the pairs with four fifths of their inliers true or more (not mixed)
+        ">= 80 % true removed": sum(true_share.get(pid, 0.0) >= 0.8 for pid in removed),
         "verdict": verdict(report),
         "models": " + ".join(str(m.num_reg_images) for m in report.models) or "0",
     }

@@ -18,6 +18,7 @@ from xdg_filter.scorers.conflict import (
     tree_side,
 )
 from xdg_filter.scorers.model_view import ModelView
+from xdg_filter.scorers.splits import candidate_sides, tree_middle
 
 
 def _inputs(database, images=None) -> ScoringInputs:
@@ -47,6 +48,44 @@ def test_the_spanning_tree_keeps_the_heavy_edges_and_its_weak_edge_cuts_the_cliq
     bridge = int(np.flatnonzero(weights[tree] == 0.5)[0])
     side = tree_side(10, edges[tree], bridge)
     assert sorted(np.flatnonzero(side).tolist()) in ([0, 1, 2, 3, 4], [5, 6, 7, 8, 9])
+
+
+def _ring_with_two_seams():
+    """A ring of 16 views, neighbours joined by weight 10, except two seams of weight 2 at
+    (3, 4) and (11, 12) and one weaker link of weight 1 at (0, 1) between them: the spanning
+    tree drops the weak link, so neither seam's cut alone separates the half {4..11}."""
+    edges = np.array([(k, (k + 1) % 16) for k in range(16)])
+    weights = np.full(16, 10.0)
+    weights[[3, 11]] = 2.0
+    weights[0] = 1.0
+    return edges, weights
+
+
+def test_the_part_between_two_tree_edges_is_one_half_of_a_ring():
+    edges, weights = _ring_with_two_seams()
+    tree = maximum_spanning_tree(16, edges, weights)
+    tree_edges = edges[tree]
+    assert (0, 1) not in map(tuple, tree_edges.tolist())
+    seam_a, seam_b = (int(np.flatnonzero((tree_edges == e).all(1))[0]) for e in ([3, 4], [11, 12]))
+    half = set(range(4, 12))
+    assert set(np.flatnonzero(tree_middle(16, tree_edges, seam_a, seam_b)).tolist()) == half
+    # Neither seam alone gives that half (the tree runs 1 -> 15 -> 0).
+    for seam in (seam_a, seam_b):
+        side = set(np.flatnonzero(tree_side(16, tree_edges, seam)).tolist())
+        assert side != half and set(range(16)) - side != half
+
+
+def test_the_candidate_splits_hold_the_ring_half_once_and_no_split_twice():
+    edges, weights = _ring_with_two_seams()
+    sides = candidate_sides(16, edges, weights, max_splits=64, pair_cuts=8)
+    keys = [frozenset(np.flatnonzero(s if s[0] else ~s).tolist()) for s in sides]
+    assert len(keys) == len(set(keys))
+    assert frozenset(set(range(16)) - set(range(4, 12))) in keys
+    # Without the parts between two tree edges, only the sweep of the spectral order could
+    # find it; the tree's own cuts cannot.
+    tree_only = candidate_sides(16, edges, weights, max_splits=64, pair_cuts=0)
+    assert len(tree_only) < len(sides)
+    assert candidate_sides(3, np.zeros((0, 2), dtype=np.int64), np.zeros(0), 64, 8) == []
 
 
 def test_the_spectral_order_puts_each_clique_on_one_side():
@@ -127,20 +166,51 @@ def test_the_turntable_folded_unfiltered_maps_correctly_in_one_model_after_the_s
     assert report.models[0].num_reg_images == len(turntable.images)
 
 
+@pytest.fixture(scope="module")
+def turntable_known(turntable, tmp_path_factory):
+    """The turntable's correct model: mapped without its doppelganger pairs."""
+    from xdg_filter.demo.build import neutralise_pairs, run_mapping
+    from xdg_filter.demo.fold import fold_report
+
+    folder = tmp_path_factory.mktemp("turntable-known")
+    shutil.copy(turntable.database_path, folder / "database.db")
+    neutralise_pairs(folder / "database.db", turntable.doppelganger_pair_ids)
+    models = run_mapping(folder / "database.db", turntable.image_path, folder / "sparse")
+    assert fold_report(models, turntable).correct and len(models) == 1
+    return models[0]
+
+
 @pytest.mark.slow
-def test_an_image_moved_to_its_twins_place_is_found_and_nothing_else(turntable, tmp_path):
+def test_the_correct_model_contradicts_the_doppelganger_pairs_and_no_true_pair(
+    turntable, turntable_known
+):
+    """Step 8 on the correct model: no pair with four fifths of its inliers true or more falls
+    below the contradicted share (0.5); nearly every doppelganger pair does (measured: all
+    115 of seed 0)."""
+    inputs = _inputs(turntable.database_path)  # every verified pair, the doppelgangers too
+    pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
+    with ColmapDatabase.open(turntable.database_path, writable=False) as db:
+        inliers = {r.pair_id: r.inlier_matches for r in db.iter_two_view_geometries()}
+    scorer = ConflictScorer()
+    shares = scorer.contradicted([ModelView.from_reconstruction(turntable_known)], pairs, inliers)
+    assert len(shares) >= 0.9 * len(pairs)  # the rest: too few inliers on 3D points
+    true_share = {pair.pair_id: pair.true_inlier_ratio for pair in turntable.pairs}
+    pure = [v for pid, v in shares.items() if true_share[pid] >= 0.8]
+    assert min(pure) >= scorer.contradicted_share
+    doppelgangers = [pid for pid in turntable.doppelganger_pair_ids if pid in shares]
+    below = sum(shares[pid] < scorer.contradicted_share for pid in doppelgangers)
+    assert below >= 0.95 * len(doppelgangers)
+
+
+@pytest.mark.slow
+def test_an_image_moved_to_its_twins_place_is_found_and_nothing_else(turntable, turntable_known):
     """Re-localisation against the finished model (step 7): in the correct model of the
     turntable (mapped without its doppelganger pairs) no image is explained better elsewhere;
     one image moved to its twin's place (the half turn, in the model's frame) is, alone."""
-    from xdg_filter.demo.build import neutralise_pairs, run_mapping
-    from xdg_filter.demo.fold import fold_report, similarity_from_poses
+    from xdg_filter.demo.fold import similarity_from_poses
     from xdg_filter.scorers.relocalise import misplaced_images
 
-    shutil.copy(turntable.database_path, tmp_path / "database.db")
-    neutralise_pairs(tmp_path / "database.db", turntable.doppelganger_pair_ids)
-    models = run_mapping(tmp_path / "database.db", turntable.image_path, tmp_path / "sparse")
-    assert fold_report(models, turntable).correct and len(models) == 1
-    rec = models[0]
+    rec = turntable_known
     view = ModelView.from_reconstruction(rec)
     inputs = _inputs(turntable.database_path)  # every verified pair, the doppelgangers too
     with ColmapDatabase.open(turntable.database_path, writable=False) as db:
@@ -188,6 +258,10 @@ def test_the_evidence_line_counts_the_images_explained_better_elsewhere():
         "pairs_not_judged_kept": 1,
     }
     assert "1 image(s) explained better elsewhere" in looked_at(details, 10)
+    assert "contradicts" not in looked_at(details, 10)
+    details["contradicted"] = 3
+    assert "3 pair(s) the last model contradicts" in looked_at(details, 10)
+    del details["contradicted"]
     rounds[0]["misplaced_images"] = []
     assert "elsewhere" not in looked_at(details, 10)
 

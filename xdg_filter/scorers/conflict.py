@@ -18,6 +18,8 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    the short tracks of the unique context much (Heinly §4.1 weighs by unique points too).
 2. **Candidate splits** (Heinly §4.2): the maximum spanning tree of that graph; removing one
    of its ``max_splits`` weakest edges splits the images in two groups. Added to these: the
+   part of the tree between two of its ``pair_cuts`` weakest edges (:func:`tree_middle`: one
+   half of a ring of views, which hangs on the rest by a weak link at each end), and the
    ``max_splits`` sweep cuts along the graph's spectral order (:func:`spectral_order`), the
    balanced weak cuts a single tree edge misses when a group hangs on by several weak links.
 3. **Conflict of a split** (Heinly §4.3): a point is *unique to A* when only images of group A
@@ -48,6 +50,13 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    elsewhere has at least ``relocalise_ratio`` times the support of the registered one, the
    image's pairs get ``p = 1 - u`` as across a split (the pairs that placed it go, the unused
    pairs that fit the better pose stay). ``relocalise_ratio=None`` turns it off.
+8. **What the last model contradicts** (:mod:`xdg_filter.scorers.consistency`): the last
+   mapping, once the rounds stop, is the scorer's best view of the scene. For each remaining
+   pair of two images in one model, each inlier whose keypoint in one image is a 3D point is
+   carried into the other image; the pair's share of those landing within ``transfer_error``
+   pixels (4) of the matched keypoint is its p when it is below ``contradicted_share`` (0.5):
+   a doppelganger pair the model does not use, which a later mapping could still pick up,
+   goes. ``transfer_error=None`` turns it off.
 
 No dense image x image array: edges, tree and conflicts live on the candidate pairs.
 """
@@ -64,9 +73,15 @@ import numpy as np
 from xdg_filter.colmap.database import ColmapDatabase
 from xdg_filter.errors import MappingError
 from xdg_filter.scorers.base import PairScores, ScoringInputs
+from xdg_filter.scorers.consistency import transferred_shares
 from xdg_filter.scorers.model_view import ModelView, cell_index
 from xdg_filter.scorers.relocalise import misplaced_images
-from xdg_filter.scorers.splits import maximum_spanning_tree, spectral_order, tree_side
+from xdg_filter.scorers.splits import (
+    candidate_sides,
+    maximum_spanning_tree,
+    spectral_order,
+    tree_side,
+)
 
 KEEP_THRESHOLD = 0.8  # the pipeline's default tau: a round sets aside what it would remove
 
@@ -84,9 +99,10 @@ class ConflictScorer:
     """p(match) from conflicting observations between groups of a first reconstruction.
 
     Settings (see the module docstring): ``min_conflict`` (0.7), ``cell`` (0.05),
-    ``min_projected`` (20), ``max_splits`` (64), ``max_depth`` (4), ``occlusion_margin`` (1.1),
-    ``max_rounds`` (3), ``relocalise_ratio`` (1.5; step 7); ``pair_rule`` ("used"; "conflict"
-    is the measured alternative).
+    ``min_projected`` (20), ``max_splits`` (64), ``pair_cuts`` (8), ``max_depth`` (4),
+    ``occlusion_margin`` (1.1), ``max_rounds`` (3), ``relocalise_ratio`` (1.5; step 7),
+    ``transfer_error`` (4.0) and ``contradicted_share`` (0.5; step 8); ``pair_rule``
+    ("used"; "conflict" is the measured alternative).
     ``num_threads`` is pycolmap's for the mappings (-1: all cores).
     """
 
@@ -100,12 +116,15 @@ class ConflictScorer:
         cell: float = 0.05,
         min_projected: int = 20,
         max_splits: int = 64,
+        pair_cuts: int = 8,
         max_depth: int = 4,
         occlusion_margin: float = 1.1,
         pair_rule: str = "used",
         split_measure: str = "pooled",
         max_rounds: int = 3,
         relocalise_ratio: float | None = 1.5,
+        transfer_error: float | None = 4.0,
+        contradicted_share: float = 0.5,
         num_threads: int = -1,
     ):
         if not 0.0 < min_conflict < 1.0:
@@ -120,7 +139,13 @@ class ConflictScorer:
             raise ValueError(f"max_rounds must be >= 1, got {max_rounds}")
         if relocalise_ratio is not None and relocalise_ratio <= 1.0:
             raise ValueError(f"relocalise_ratio must be > 1 (or None), got {relocalise_ratio}")
+        if transfer_error is not None and transfer_error <= 0:
+            raise ValueError(f"transfer_error must be > 0 (or None), got {transfer_error}")
         self.relocalise_ratio = relocalise_ratio
+        if not 0.0 < contradicted_share <= 1.0:
+            raise ValueError(f"contradicted_share must be in (0, 1], got {contradicted_share}")
+        self.transfer_error = transfer_error
+        self.contradicted_share = contradicted_share
         self.pair_rule = pair_rule
         self.split_measure = split_measure
         self.max_rounds = max_rounds
@@ -128,6 +153,7 @@ class ConflictScorer:
         self.cell = cell
         self.min_projected = min_projected
         self.max_splits = max_splits
+        self.pair_cuts = pair_cuts
         self.max_depth = max_depth
         # A projected point deeper than this times the mean depth of what the image observes
         # in that cell is hidden behind it (the far side of an object), not missing from it.
@@ -190,8 +216,12 @@ class ConflictScorer:
                             f"(nothing was edited): {err}"
                         ) from err
                 details["mapping_seconds"] += seconds
+                views = [
+                    m if isinstance(m, ModelView) else ModelView.from_reconstruction(m)
+                    for m in models
+                ]
                 alive = [pair for pair in pairs if p[pair[0]] >= KEEP_THRESHOLD]
-                scores, found = self.score_models(models, alive, inliers)
+                scores, found = self.score_models(views, alive, inliers)
                 newly = [pid for pid, v in scores.items() if v < KEEP_THRESHOLD]
                 for pid, v in scores.items():
                     p[pid] = min(p[pid], v)
@@ -199,6 +229,16 @@ class ConflictScorer:
                 if not newly:
                     break
                 set_aside(copy, newly)
+        if self.transfer_error is not None:
+            # Step 8: the last mapping is the scorer's best view of the scene; a pair most of
+            # whose inliers it contradicts goes (p = the share it explains).
+            alive = [pair for pair in pairs if p[pair[0]] >= KEEP_THRESHOLD]
+            shares = self.contradicted(views, alive, inliers)
+            below = min(self.contradicted_share, KEEP_THRESHOLD)
+            for pid, v in shares.items():
+                if v < self.contradicted_share:
+                    p[pid] = min(p[pid], v)
+            details["contradicted"] = sum(v < below for v in shares.values())  # now removed
         last = details["rounds"][0]
         details["pairs_judged"] = last["pairs_judged"]
         details["pairs_not_judged_kept"] = last["pairs_not_judged_kept"]
@@ -262,6 +302,25 @@ class ConflictScorer:
         }
         return p, details
 
+    def contradicted(self, views: list[ModelView], pairs, inliers) -> dict[int, float]:
+        """Step 8: per pair of two images in one model, the share of its inliers the model
+        carries from one image to the other
+        (:func:`~xdg_filter.scorers.consistency.transferred_shares`)."""
+        shares: dict[int, float] = {}
+        for view in views:
+            row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
+            inside = [(pid, row[a], row[b]) for pid, a, b in pairs if a in row and b in row]
+            if not inside:
+                continue
+            edges = np.array([(a, b) for _, a, b in inside], dtype=np.int64)
+            found = transferred_shares(
+                view, edges, [inliers.get(pid) for pid, _, _ in inside], self.transfer_error
+            )
+            for (pid, _, _), share in zip(inside, found.tolist(), strict=True):
+                if share == share:  # NaN: too few inliers on 3D points to judge
+                    shares[pid] = share
+        return shares
+
     def pair_usage(self, view: ModelView, edges: np.ndarray, matches: list):
         """Per pair: share of inliers fused into one 3D point, and the 1/(n-1) edge weight."""
         track_length = np.bincount(view.obs_point, minlength=len(view.xyz)).astype(np.float64)
@@ -285,21 +344,7 @@ class ConflictScorer:
         local[rows] = np.arange(len(rows))
         keep = (local[edges[:, 0]] >= 0) & (local[edges[:, 1]] >= 0) & (weight > 0)
         sub_edges, sub_weight = local[edges[keep]], weight[keep]
-        tree = maximum_spanning_tree(len(rows), sub_edges, sub_weight)
-        if len(tree) == 0:
-            return []
-        tree_edges = sub_edges[tree]
-        # Candidate sides: the weakest tree edges' cuts (Heinly §4.2) and the sweep cuts of
-        # the spectral order; both sides must hold at least two images.
-        sides = [
-            tree_side(len(rows), tree_edges, cut)
-            for cut in np.argsort(sub_weight[tree], kind="stable")[: self.max_splits].tolist()
-        ]
-        order = spectral_order(len(rows), sub_edges, sub_weight)
-        for cut in np.linspace(2, len(rows) - 2, min(self.max_splits, len(rows) - 3)):
-            side = np.zeros(len(rows), dtype=bool)
-            side[order[: int(round(cut))]] = True
-            sides.append(side)
+        sides = candidate_sides(len(rows), sub_edges, sub_weight, self.max_splits, self.pair_cuts)
         best: Split | None = None
         for side in sides:
             if side.sum() < 2 or (~side).sum() < 2:
@@ -425,6 +470,11 @@ def looked_at(details: dict, num_pairs: int) -> str:
         f"pairs, kept {details['pairs_not_judged_kept']} it could not judge (an image not "
         f"registered, or the two in different models); {cut} split(s) cut"
         + (f", {moved} image(s) explained better elsewhere" if moved else "")
+        + (
+            f", {details['contradicted']} pair(s) the last model contradicts"
+            if details.get("contradicted")
+            else ""
+        )
     )
 
 

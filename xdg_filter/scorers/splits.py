@@ -1,10 +1,45 @@
 """Candidate splits of a camera graph, on its edge list only (no N x N array): the maximum
-spanning tree and the side of one of its edges (Heinly et al. ECCV 2014 §4.2), and the spectral
-order whose sweep cuts give balanced weak cuts."""
+spanning tree and the side of one of its edges (Heinly et al. ECCV 2014 §4.2), the part of the
+tree between two of its edges, and the spectral order whose sweep cuts give balanced weak
+cuts."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
+
+
+def candidate_sides(
+    num_nodes: int, edges: np.ndarray, weights: np.ndarray, max_splits: int, pair_cuts: int
+) -> list[np.ndarray]:
+    """Boolean masks of one side of each candidate split (empty without a spanning edge).
+
+    The sides of the ``max_splits`` weakest edges of the maximum spanning tree (Heinly §4.2),
+    the parts between two of its ``pair_cuts`` weakest edges (:func:`tree_middle`) and the
+    ``max_splits`` sweep cuts of the spectral order, each split once (a side and its
+    complement are one split; the first found is kept). A side may hold a single node; the
+    caller skips what it cannot judge.
+    """
+    tree = maximum_spanning_tree(num_nodes, edges, weights)
+    if len(tree) == 0:
+        return []
+    tree_edges = edges[tree]
+    weakest = np.argsort(weights[tree], kind="stable").tolist()
+    sides = [tree_side(num_nodes, tree_edges, cut) for cut in weakest[:max_splits]]
+    sides += [
+        tree_middle(num_nodes, tree_edges, a, b)
+        for a, b in itertools.combinations(weakest[:pair_cuts], 2)
+    ]
+    order = spectral_order(num_nodes, edges, weights)
+    for cut in np.linspace(2, num_nodes - 2, max(0, min(max_splits, num_nodes - 3))):
+        side = np.zeros(num_nodes, dtype=bool)
+        side[order[: int(round(cut))]] = True
+        sides.append(side)
+    unique: dict[bytes, np.ndarray] = {}
+    for side in sides:
+        unique.setdefault((side if side[0] else ~side).tobytes(), side)
+    return list(unique.values())
 
 
 def maximum_spanning_tree(num_nodes: int, edges: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -50,19 +85,45 @@ def spectral_order(num_nodes: int, edges: np.ndarray, weights: np.ndarray, itera
     return np.argsort(vector * scale, kind="stable")
 
 
-def tree_side(num_nodes: int, tree_edges: np.ndarray, cut: int) -> np.ndarray:
-    """Boolean mask of the nodes on the side of tree edge ``cut``'s first node."""
+def tree_components(num_nodes: int, tree_edges: np.ndarray, cuts) -> np.ndarray:
+    """Component label of every node once the tree edges ``cuts`` (indices) are removed."""
+    removed = set(int(c) for c in cuts)
     neighbours: list[list[int]] = [[] for _ in range(num_nodes)]
     for k, (a, b) in enumerate(tree_edges.tolist()):
-        if k != cut:
+        if k not in removed:
             neighbours[a].append(b)
             neighbours[b].append(a)
-    side = np.zeros(num_nodes, dtype=bool)
-    stack = [int(tree_edges[cut, 0])]
-    side[stack[0]] = True
-    while stack:
-        for n in neighbours[stack.pop()]:
-            if not side[n]:
-                side[n] = True
-                stack.append(n)
-    return side
+    label = np.full(num_nodes, -1, dtype=np.int64)
+    count = 0
+    for start in range(num_nodes):
+        if label[start] >= 0:
+            continue
+        label[start] = count
+        stack = [start]
+        while stack:
+            for n in neighbours[stack.pop()]:
+                if label[n] < 0:
+                    label[n] = count
+                    stack.append(n)
+        count += 1
+    return label
+
+
+def tree_side(num_nodes: int, tree_edges: np.ndarray, cut: int) -> np.ndarray:
+    """Boolean mask of the nodes on the side of tree edge ``cut``'s first node."""
+    label = tree_components(num_nodes, tree_edges, [cut])
+    return label == label[int(tree_edges[cut, 0])]
+
+
+def tree_middle(num_nodes: int, tree_edges: np.ndarray, cut_a: int, cut_b: int) -> np.ndarray:
+    """Boolean mask of the part of the tree between edges ``cut_a`` and ``cut_b``.
+
+    Removing two tree edges leaves three parts; the two outer ones are single-edge sides
+    already, the middle one (touching both removed edges) is not: it is a group that hangs on
+    the rest by two weak links, as one half of a ring of views does.
+    """
+    label = tree_components(num_nodes, tree_edges, [cut_a, cut_b])
+    ends_a = {int(label[n]) for n in tree_edges[cut_a].tolist()}
+    ends_b = {int(label[n]) for n in tree_edges[cut_b].tolist()}
+    (middle,) = ends_a & ends_b
+    return label == middle

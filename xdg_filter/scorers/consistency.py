@@ -1,0 +1,70 @@
+"""What the finished model contradicts: each pair's inliers carried through the model.
+
+Once the rounds of the conflict scorer (:mod:`xdg_filter.scorers.conflict`) have taken the
+fold apart, the last mapping is the scorer's best view of the scene. A true pair's inliers are
+true correspondences: where one keypoint of an inlier is a 3D point of the model, that point
+projects onto the other keypoint in the other image. A doppelganger pair's inliers match the
+twin's surface instead, so the point lands elsewhere (or behind the camera). Each pair gets the
+share of its *transferable* inliers (one keypoint a 3D point; both directions counted) that
+land within ``max_error`` pixels (4: the mapper's own ``filter_max_reproj_error``) of the
+matched keypoint, when at least ``MIN_TRANSFERABLE`` of them can be carried (else no verdict).
+
+A transfer, not an epipolar test: on a street of identical facades the twin lies along the
+walk, which is along the baseline, so a doppelganger's matches satisfy the true epipolar
+geometry (measured on the rendered street: the Sampson distance let its kept doppelganger pair
+through, the transfer removes all 101). Measured on the correct (known-answer) models of the
+rendered scenes: no pair with four fifths of its inliers true scores below 0.5, and at most 3 of
+101-116 doppelganger pairs per scene reach it.
+
+This is only as right as the model: an image the model still misplaces contradicts its true
+pairs (they go) and explains its doppelganger pairs (they stay), which leaves the fold as it
+was. Pairs with an image outside the model are not judged here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from xdg_filter.scorers.model_view import ModelView
+
+MIN_TRANSFERABLE = 15  # as many as the least a pair needs to be a candidate (--min-inliers)
+
+
+def transferred_shares(
+    view: ModelView, edges: np.ndarray, matches: list, max_error: float = 4.0
+) -> np.ndarray:
+    """Per edge (image rows of ``view``): the share of its transferable inlier ``matches``
+    that the model carries within ``max_error`` pixels of the matched keypoint; NaN for an
+    edge with fewer than ``MIN_TRANSFERABLE`` of them, or when ``view`` has no keypoint
+    positions. One projection per image, over the inliers of all its pairs."""
+    from xdg_filter.scorers.relocalise import incident_edges
+
+    within = np.zeros(len(edges))
+    judged = np.zeros(len(edges))
+    if view.keypoint_source is None or len(edges) == 0:
+        return np.full(len(edges), np.nan)
+    for row, incident in enumerate(incident_edges(view.num_images, edges)):
+        points, targets, owners = [], [], []
+        for k in incident.tolist():
+            m = matches[k]
+            if m is None or len(m) == 0:
+                continue
+            a, b = edges[k]
+            source, theirs, mine = (a, m[:, 0], m[:, 1]) if b == row else (b, m[:, 1], m[:, 0])
+            table = view.keypoint_point[source]
+            ids = table[np.minimum(theirs, len(table) - 1)]
+            keep = ids >= 0
+            points.append(ids[keep])
+            targets.append(mine[keep].astype(np.int64))
+            owners.append(np.full(int(keep.sum()), k, dtype=np.int64))
+        if not points:
+            continue
+        point, target, owner = map(np.concatenate, (points, targets, owners))
+        keypoints = np.asarray(view.keypoint_source(row), dtype=np.float64).reshape(-1, 2)
+        xy, _ = view.project(row, view.xyz[point])  # NaN behind the camera or outside
+        error = np.linalg.norm(xy - keypoints[np.minimum(target, len(keypoints) - 1)], axis=1)
+        within += np.bincount(
+            owner, weights=np.nan_to_num(error, nan=np.inf) <= max_error, minlength=len(edges)
+        )
+        judged += np.bincount(owner, minlength=len(edges))
+    return np.where(judged >= MIN_TRANSFERABLE, within / np.maximum(judged, 1), np.nan)
