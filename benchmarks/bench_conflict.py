@@ -32,6 +32,9 @@ import numpy as np
 POINT_SPACING = 0.6  # world units between wall points
 VIEW_HALF_WIDTH = 30.0  # a camera observes the wall points within this distance along x
 CAMERA_SPACING = 0.5
+# Wide enough that every point a camera observes (within VIEW_HALF_WIDTH) lies inside its
+# image: 500 px per unit at depth 10 is 50 px per unit along the wall.
+IMAGE_WIDTH = int(2 * VIEW_HALF_WIDTH * 50)
 
 
 def synthetic_view(num_images: int, num_pairs: int):
@@ -41,7 +44,7 @@ def synthetic_view(num_images: int, num_pairs: int):
     from xdg_filter.scorers.conflict import ModelView
 
     camera = pycolmap.Camera.create_from_model_id(
-        1, pycolmap.CameraModelId.PINHOLE, 500.0, 1000, 1000
+        1, pycolmap.CameraModelId.PINHOLE, 500.0, IMAGE_WIDTH, 1000
     )
     centers = np.arange(num_images) * CAMERA_SPACING
     num_points = int((centers[-1] + 2 * VIEW_HALF_WIDTH) / POINT_SPACING) + 1
@@ -59,14 +62,15 @@ def synthetic_view(num_images: int, num_pairs: int):
     poses[:, :, 3] = -(np.stack([centers, np.zeros(num_images), np.zeros(num_images)], 1) @ R.T)
     cam_points = xyz[obs_point] - np.stack([centers[obs_image], 0 * obs_image, 0 * obs_image], 1)
     obs_xy = np.stack(
-        [500.0 * cam_points[:, 0] / 10.0 + 500.0, np.full(len(obs_point), 500.0)], axis=1
+        [500.0 * cam_points[:, 0] / 10.0 + IMAGE_WIDTH / 2, np.full(len(obs_point), 500.0)],
+        axis=1,
     )
     keypoint_point = {i: np.arange(first[i], last[i], dtype=np.int64) for i in range(num_images)}
     view = ModelView(
         image_ids=np.arange(1, num_images + 1, dtype=np.int64),
         cam_from_world=poses,
         cameras=[camera] * num_images,
-        sizes=np.tile([1000.0, 1000.0], (num_images, 1)),
+        sizes=np.tile([float(IMAGE_WIDTH), 1000.0], (num_images, 1)),
         obs_image=obs_image,
         obs_point=obs_point,
         obs_xy=obs_xy,

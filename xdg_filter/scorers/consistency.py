@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from xdg_filter.scorers.model_view import ModelView
+from xdg_filter.scorers.relocalise import incident_edges
 
 MIN_TRANSFERABLE = 15  # as many as the least a pair needs to be a candidate (--min-inliers)
 
@@ -37,8 +38,6 @@ def transferred_shares(
     that the model carries within ``max_error`` pixels of the matched keypoint; NaN for an
     edge with fewer than ``MIN_TRANSFERABLE`` of them, or when ``view`` has no keypoint
     positions. One projection per image, over the inliers of all its pairs."""
-    from xdg_filter.scorers.relocalise import incident_edges
-
     within = np.zeros(len(edges))
     judged = np.zeros(len(edges))
     if view.keypoint_source is None or len(edges) == 0:
