@@ -270,3 +270,13 @@ def test_a_relocalise_ratio_of_one_or_less_is_refused():
     with pytest.raises(ValueError, match="relocalise_ratio must be > 1"):
         ConflictScorer(relocalise_ratio=1.0)
     assert ConflictScorer(relocalise_ratio=None).relocalise_ratio is None
+
+
+def test_step_8_settings_out_of_range_are_refused():
+    with pytest.raises(ValueError, match="transfer_error must be > 0"):
+        ConflictScorer(transfer_error=0.0)
+    with pytest.raises(ValueError, match="contradicted_share must be in"):
+        ConflictScorer(contradicted_share=0.0)
+    with pytest.raises(ValueError, match="contradicted_share must be in"):
+        ConflictScorer(contradicted_share=1.5)
+    assert ConflictScorer(transfer_error=None).transfer_error is None

@@ -141,9 +141,9 @@ class ConflictScorer:
             raise ValueError(f"relocalise_ratio must be > 1 (or None), got {relocalise_ratio}")
         if transfer_error is not None and transfer_error <= 0:
             raise ValueError(f"transfer_error must be > 0 (or None), got {transfer_error}")
-        self.relocalise_ratio = relocalise_ratio
         if not 0.0 < contradicted_share <= 1.0:
             raise ValueError(f"contradicted_share must be in (0, 1], got {contradicted_share}")
+        self.relocalise_ratio = relocalise_ratio
         self.transfer_error = transfer_error
         self.contradicted_share = contradicted_share
         self.pair_rule = pair_rule
