@@ -145,7 +145,9 @@ def test_the_turntable_folded_unfiltered_maps_correctly_in_one_model_after_the_s
     scores = ConflictScorer().score(inputs).p_match
     removed = [pid for pid, p in scores.items() if p < 0.8]
     doppelgangers = set(turntable.doppelganger_pair_ids)
-    assert len(set(removed) & doppelgangers) > 0.8 * len(doppelgangers)
+    # The rounds remove the pairs the fold used; step 8 those the repaired model contradicts
+    # (measured on seed 0: 114-115 of 115 removed in all; > 80 % before step 8).
+    assert len(set(removed) & doppelgangers) >= 0.95 * len(doppelgangers)
     # A pair across the fold gets p = the share of its inliers the fold did not fuse, so a
     # *mixed* pair (half or more of its inliers true, the rest doppelganger matches: not
     # labelled a doppelganger) is removed when over a fifth of its inliers are doppelganger
