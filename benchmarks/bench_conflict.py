@@ -10,12 +10,11 @@ synthetic first reconstruction built in numpy (:class:`~xdg_filter.scorers.confl
 cameras along a walk facing a wall of 3D points, each camera observing the points within its
 view, every image paired with its next ``pairs / images`` images, inliers = the points a pair
 shares. No fold: every candidate split is evaluated and none is taken (the search is the cost;
-a taken split only adds a search on each side), then step 8 (each pair's inliers against the
-model's two poses: every pair agrees with them here, so none is contradicted). Each size runs
-in a fresh process, so its peak memory (ru_maxrss) is its own; a tenth-size run in the same
-call shows how it grows. The share
-spent in mapping is measured on real scenes in the README's scene table (``details`` of the
-scorer: ``mapping_seconds`` against ``seconds``).
+a taken split only adds a search on each side), then step 8 (each pair's inliers carried
+through the model: every pair agrees with it here, so none is contradicted). Each size runs in
+a fresh process, so its peak memory (ru_maxrss) is its own; a tenth-size run in the same call
+shows how it grows. The share spent in mapping is measured on real scenes in the README's
+scene table (``details`` of the scorer: ``mapping_seconds`` against ``seconds``).
 """
 
 from __future__ import annotations
