@@ -253,8 +253,7 @@ class ConflictScorer:
         for rec in models:
             view = rec if isinstance(rec, ModelView) else ModelView.from_reconstruction(rec)
             self._cache: dict = {}
-            row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
-            inside = [(pid, row[a], row[b]) for pid, a, b in pairs if a in row and b in row]
+            inside = pairs_inside(view, pairs)
             if not inside:
                 continue
             judged += len(inside)
@@ -308,8 +307,7 @@ class ConflictScorer:
         (:func:`~xdg_filter.scorers.consistency.transferred_shares`)."""
         shares: dict[int, float] = {}
         for view in views:
-            row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
-            inside = [(pid, row[a], row[b]) for pid, a, b in pairs if a in row and b in row]
+            inside = pairs_inside(view, pairs)
             if not inside:
                 continue
             edges = np.array([(a, b) for _, a, b in inside], dtype=np.int64)
@@ -457,6 +455,13 @@ class ConflictScorer:
             (cells[seen] + offsets[j]).astype(np.int32),
         )
         return self._cache[key]
+
+
+def pairs_inside(view: ModelView, pairs) -> list[tuple[int, int, int]]:
+    """(pair_id, row1, row2) of the ``pairs`` [(pair_id, image_id1, image_id2)] whose two
+    images are both in ``view``."""
+    row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
+    return [(pid, row[a], row[b]) for pid, a, b in pairs if a in row and b in row]
 
 
 def looked_at(details: dict, num_pairs: int) -> str:

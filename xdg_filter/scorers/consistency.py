@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from xdg_filter.scorers.model_view import ModelView
-from xdg_filter.scorers.relocalise import incident_edges
+from xdg_filter.scorers.relocalise import carried_inliers, incident_edges
 
 MIN_TRANSFERABLE = 15  # as many as the least a pair needs to be a candidate (--min-inliers)
 
@@ -43,25 +43,12 @@ def transferred_shares(
     if view.keypoint_source is None or len(edges) == 0:
         return np.full(len(edges), np.nan)
     for row, incident in enumerate(incident_edges(view.num_images, edges)):
-        points, targets, owners = [], [], []
-        for k in incident.tolist():
-            m = matches[k]
-            if m is None or len(m) == 0:
-                continue
-            a, b = edges[k]
-            source, theirs, mine = (a, m[:, 0], m[:, 1]) if b == row else (b, m[:, 1], m[:, 0])
-            table = view.keypoint_point[source]
-            ids = table[np.minimum(theirs, len(table) - 1)]
-            keep = ids >= 0
-            points.append(ids[keep])
-            targets.append(mine[keep].astype(np.int64))
-            owners.append(np.full(int(keep.sum()), k, dtype=np.int64))
-        if not points:
+        target, point, owner = carried_inliers(view, row, edges, matches, incident)
+        if len(point) == 0:
             continue
-        point, target, owner = map(np.concatenate, (points, targets, owners))
         keypoints = np.asarray(view.keypoint_source(row), dtype=np.float64).reshape(-1, 2)
         xy, _ = view.project(row, view.xyz[point])  # NaN behind the camera or outside
-        error = np.linalg.norm(xy - keypoints[np.minimum(target, len(keypoints) - 1)], axis=1)
+        error = np.linalg.norm(xy - keypoints[target], axis=1)
         within += np.bincount(
             owner, weights=np.nan_to_num(error, nan=np.inf) <= max_error, minlength=len(edges)
         )

@@ -47,12 +47,12 @@ def incident_edges(num_images: int, edges: np.ndarray) -> list[np.ndarray]:
     return [index[order[bounds[r] : bounds[r + 1]]] for r in range(num_images)]
 
 
-def correspondences(
+def carried_inliers(
     view: ModelView, row: int, edges: np.ndarray, matches: list, incident: np.ndarray
-) -> np.ndarray:
-    """(K, 2) distinct (keypoint of ``row``, 3D point) pairs from the inliers of its pairs
-    (``incident``: their edge indices): every inlier whose other keypoint is a 3D point."""
-    found = []
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every inlier of ``row``'s pairs (``incident``: their edge indices) whose keypoint in the
+    other image is a 3D point: (keypoint of ``row``, 3D point, edge index), one entry each."""
+    mine_all, points, owners = [], [], []
     for k in incident.tolist():
         m = matches[k]
         if m is None or len(m) == 0:
@@ -64,13 +64,24 @@ def correspondences(
         ids = np.full(len(theirs), -1, dtype=np.int64)
         ids[ok] = their_points[theirs[ok]]
         keep = ids >= 0
-        found.append(np.stack([mine[keep].astype(np.int64), ids[keep]], 1))
-    if not found:
-        return np.zeros((0, 2), dtype=np.int64)
-    both = np.concatenate(found)
+        mine_all.append(mine[keep].astype(np.int64))
+        points.append(ids[keep])
+        owners.append(np.full(int(keep.sum()), k, dtype=np.int64))
+    if not points:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, empty
+    return np.concatenate(mine_all), np.concatenate(points), np.concatenate(owners)
+
+
+def correspondences(
+    view: ModelView, row: int, edges: np.ndarray, matches: list, incident: np.ndarray
+) -> np.ndarray:
+    """(K, 2) distinct (keypoint of ``row``, 3D point) pairs from the inliers of its pairs
+    (``incident``: their edge indices): every inlier whose other keypoint is a 3D point."""
+    mine, points, _ = carried_inliers(view, row, edges, matches, incident)
     # One int64 key per (keypoint, point): a 1-D unique, several times faster than axis=0.
-    keys = np.unique(both[:, 0] * len(view.xyz) + both[:, 1])
-    return np.stack(np.divmod(keys, len(view.xyz)), 1)
+    keys = np.unique(mine * len(view.xyz) + points)
+    return np.stack(np.divmod(keys, len(view.xyz)), 1).reshape(-1, 2)
 
 
 def support(view: ModelView, row: int, xy: np.ndarray, xyz: np.ndarray, max_error: float) -> int:
