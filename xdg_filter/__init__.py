@@ -6,6 +6,25 @@ The public API: :func:`filter_database` (one filter run), :func:`undo`, the scor
 
 from __future__ import annotations
 
+# zlib must be loaded before pycolmap: with pycolmap 4.2.1's wheel loaded first, every later
+# deflate in the process (a cv2 or Pillow PNG write, gzip) aborts with "free(): invalid
+# pointer" (measured with CPython 3.11's shared zlib module). Loaded here, before any of our
+# modules can import pycolmap; a script that imported pycolmap first is warned.
+import sys  # noqa: E402
+import warnings  # noqa: E402
+import zlib  # noqa: F401, E402
+
+_loaded = list(sys.modules)  # in import order
+if "pycolmap" in _loaded and _loaded.index("pycolmap") < _loaded.index("zlib"):
+    warnings.warn(
+        "pycolmap was imported before zlib: with pycolmap 4.2.1 a PNG write (the HTML report, "
+        "--graph-png, the demo) can then abort the process; import xdg_filter (or zlib) before "
+        "pycolmap",
+        RuntimeWarning,
+        stacklevel=2,
+    )
+del _loaded
+
 __version__ = "0.1.0"
 
 from xdg_filter.colmap.edit import RemoveMode  # noqa: E402
