@@ -173,7 +173,7 @@ def removed_by(p_match: dict[int, float]) -> list[int]:
 def scene_rows(demo: DemoScene, workdir: Path) -> list[dict]:
     candidates, _ = candidates_of(demo)
     rows = [{"run": "unfiltered", **judge(demo, [], workdir)}]
-    for scorer in (GeometricScorer(), ConflictScorer(num_threads=2)):
+    for scorer in (GeometricScorer(), ConflictScorer()):
         scores = scorer.score(ScoringInputs(candidates, demo.database_path, demo.image_path))
         rows.append({"run": scorer.name, **judge(demo, removed_by(scores.p_match), workdir)})
     return rows
@@ -182,12 +182,12 @@ def scene_rows(demo: DemoScene, workdir: Path) -> list[dict]:
 def sensitivity_row(demo: DemoScene, workdir: Path) -> dict:
     candidates, inliers = candidates_of(demo)
     pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in candidates]
-    first = first_reconstruction(demo.database_path, demo.image_path, 2)  # the same in every cell
+    first = first_reconstruction(demo.database_path, demo.image_path)  # the same in every cell
     row = {}
     for name, (default, *changed) in SENSITIVITY.items():
         for value in [default, *changed] if name == "min_conflict" else changed:
             settings = {} if value == default else {name: value}
-            scorer = ConflictScorer(num_threads=2, **settings)
+            scorer = ConflictScorer(**settings)
             p, _ = scorer.score_rounds(demo.database_path, demo.image_path, pairs, inliers, first)
             key = "default" if value == default else f"{name}={value:g}"
             row[key] = judge(demo, removed_by(p), workdir)["verdict"]

@@ -174,14 +174,26 @@ def main() -> None:
     help="With --then-map: also map the unfiltered graph (on a temporary copy) and show both.",
 )
 @click.option(
-    "--num-threads", type=int, default=-1, show_default=True, help="Mapper threads (-1: all cores)."
+    "--num-threads",
+    type=int,
+    default=-1,
+    show_default=True,
+    help="With --then-map / --compare: mapper threads (-1: all cores; 1: the same model on every run).",
 )
 @click.option(
     "--seed",
     type=int,
     default=0,
     show_default=True,
-    help="Mapper random seed, for reproducible models.",
+    help="Mapper random seed; with --num-threads 1 the model is the same on every run (the multi-threaded mapper is not bit-reproducible).",
+)
+@click.option(
+    "--scorer-threads",
+    type=click.IntRange(-1),
+    callback=lambda ctx, param, value: not_zero(param, value),
+    default=1,
+    show_default=True,
+    help="Conflict scorer (and auto without weights): threads of its private mappings. 1 gives the same scores on every run; more (-1: all cores) maps large collections faster, but the scores can then differ between runs.",
 )
 @xdg_model_options
 @click.option(
@@ -412,3 +424,10 @@ main.add_command(report_command)
 
 if __name__ == "__main__":
     main()
+
+
+def not_zero(param, value: int) -> int:
+    """pycolmap's thread counts: -1 (all cores) or at least 1; 0 is refused (exit 2)."""
+    if value == 0:
+        raise click.BadParameter("0 threads: use 1, more, or -1 for all cores", param=param)
+    return value

@@ -282,3 +282,42 @@ def test_step_8_settings_out_of_range_are_refused():
     with pytest.raises(ValueError, match="contradicted_share must be in"):
         ConflictScorer(contradicted_share=1.5)
     assert ConflictScorer(transfer_error=None).transfer_error is None
+
+
+def test_the_scores_are_the_same_on_every_run_and_the_threads_are_reported(demo_scene, tmp_path):
+    """One mapping thread (the default): two runs in two processes give byte-identical scores.
+    (pycolmap's multi-threaded mapper does not: on a duplicates scene three runs with two
+    threads gave three different score sets, measured.) The JSON says how many threads mapped."""
+    import json
+
+    from helpers.clirun import xdg_process
+
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"scores{k}.tsv"
+        run = xdg_process(
+            demo_scene.database_path,
+            *("--images", demo_scene.image_path, "--scorer", "conflict", "--dry-run"),
+            *("--scores-out", out, "--json", "-q"),
+            timeout=300,
+        )
+        assert run.returncode == 0, run.stderr[-2000:]
+        runs.append((out.read_bytes(), json.loads(run.stdout)))
+    assert runs[0][0] == runs[1][0]
+    assert runs[0][1]["scorer_details"]["mapping_threads"] == 1
+
+
+def test_zero_scorer_threads_are_refused_with_a_usage_error(synthetic):
+    from helpers.clirun import xdg_process
+
+    run = xdg_process(synthetic.database, "--scorer", "conflict", "--scorer-threads", "0")
+    assert run.returncode == 2
+    assert "use 1, more, or -1 for all cores" in run.stderr
+
+
+def test_the_scorer_threads_reach_the_conflict_and_the_weight_free_scorer():
+    from xdg_filter.scorers.weight_free import WeightFreeScorer
+
+    options = ScorerOptions(scorer_threads=-1)
+    assert make_scorer("conflict", options).num_threads == -1
+    assert ConflictScorer().num_threads == 1 and WeightFreeScorer().num_threads == 1

@@ -238,7 +238,9 @@ def run_mapping(
     database_path: str | Path, image_path: str | Path, output_path: str | Path
 ) -> dict[int, pycolmap.Reconstruction]:
     """Plain incremental mapping (the filter's own, :func:`xdg_filter.colmap.mapping.run_mapping`)
-    with the demo's fixed seed, models of three images kept; ``image_path`` is not read."""
+    with the demo's fixed seed on one thread (the same model on every run: pycolmap's
+    multi-threaded mapper is not bit-reproducible), models of three images kept; ``image_path``
+    is not read."""
     from xdg_filter.colmap.mapping import run_mapping as map_database
 
     result = map_database(
@@ -246,7 +248,7 @@ def run_mapping(
         None,
         Path(output_path),
         images_total=0,
-        num_threads=2,
+        num_threads=1,  # one thread: the same model on every run
         seed=0,
         min_model_size=3,
         progress=False,

@@ -71,14 +71,14 @@ def run_demo(
         scorer = FileScorer([known], note="the generator's known answer, applied with --scores")
     elif scorer is None:
         # The weight-free default, as `xdg-filter DB` without weights runs it.
-        scorer = WeightFreeScorer(num_threads=2)
+        scorer = WeightFreeScorer()
     options = FilterOptions(
         database=scene.database_path,
         images=scene.image_path,
         then_map=True,
         compare=True,
         output=folder / "sparse",
-        num_threads=2,
+        num_threads=1,  # the same models on every run (and the scorer maps on one thread)
         seed=0,
         progress=show_progress,
         run_info={"demo_seed": seed, "demo_scene": scene_name},

@@ -31,6 +31,9 @@ class ScorerOptions:
     score_cache: Path | None = None  # None: DATABASE.xdg-scores.sqlite
     compile: bool | None = None  # None: when it pays (the engine's rule)
     decode_workers: int | None = None  # image decoding threads
+    # The conflict scorer's private mappings: 1 thread gives the same scores on every run
+    # (pycolmap's multi-threaded mapper does not); more is faster on large collections.
+    scorer_threads: int = 1
 
 
 def make_scorer(name: str, options: ScorerOptions) -> Scorer:
@@ -46,7 +49,7 @@ def make_scorer(name: str, options: ScorerOptions) -> Scorer:
     if name == "conflict":
         from xdg_filter.scorers.conflict import ConflictScorer
 
-        return ConflictScorer()
+        return ConflictScorer(num_threads=options.scorer_threads)
     if name == "geometric":
         from xdg_filter.scorers.geometric import GeometricScorer
 
@@ -54,7 +57,7 @@ def make_scorer(name: str, options: ScorerOptions) -> Scorer:
     if name == "auto" and not xdg_weights_found(options):
         from xdg_filter.scorers.weight_free import WeightFreeScorer
 
-        return WeightFreeScorer()
+        return WeightFreeScorer(num_threads=options.scorer_threads)
     from xdg_filter.scorers.xdg import XDGScorer  # torch: imported only when needed
 
     return XDGScorer.from_options(options, required=True)

@@ -103,7 +103,8 @@ class ConflictScorer:
     ``occlusion_margin`` (1.1), ``max_rounds`` (3), ``relocalise_ratio`` (1.5; step 7),
     ``transfer_error`` (4.0) and ``contradicted_share`` (0.5; step 8); ``pair_rule``
     ("used"; "conflict" is the measured alternative).
-    ``num_threads`` is pycolmap's for the mappings (-1: all cores).
+    ``num_threads`` is pycolmap's for the mappings: 1 (the default) gives the same scores on
+    every run; pycolmap's multi-threaded mapper does not (-1: all cores).
     """
 
     name = "conflict"
@@ -125,7 +126,7 @@ class ConflictScorer:
         relocalise_ratio: float | None = 1.5,
         transfer_error: float | None = 4.0,
         contradicted_share: float = 0.5,
-        num_threads: int = -1,
+        num_threads: int = 1,
     ):
         if not 0.0 < min_conflict < 1.0:
             raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
@@ -196,7 +197,7 @@ class ConflictScorer:
         """
         p = {pid: 1.0 for pid, _, _ in pairs}
         num_images = len({i for _, a, b in pairs for i in (a, b)})  # for the progress bar
-        details: dict = {"rounds": [], "mapping_seconds": 0.0}
+        details: dict = {"rounds": [], "mapping_seconds": 0.0, "mapping_threads": self.num_threads}
         with tempfile.TemporaryDirectory(prefix="xdg-conflict-") as scratch:
             copy = Path(scratch) / "database.db"
             from xdg_filter.colmap.mapping import copy_database
@@ -512,7 +513,7 @@ def set_aside(database: Path, pair_ids: list[int]) -> None:
     neutralise_pairs(Path(database), pair_ids)
 
 
-def first_reconstruction(database: Path, images: Path | None, num_threads: int = -1):
+def first_reconstruction(database: Path, images: Path | None, num_threads: int = 1):
     """One pycolmap incremental mapping of a copy of ``database``: (models, seconds).
 
     The copy is made with SQLite's backup API and our connection is closed before pycolmap

@@ -18,7 +18,7 @@ class WeightFreeScorer:
 
     per_pair = False  # both judge pairs from the whole database
 
-    def __init__(self, *, max_images: int = CONFLICT_MAX_IMAGES, num_threads: int = -1):
+    def __init__(self, *, max_images: int = CONFLICT_MAX_IMAGES, num_threads: int = 1):
         self.max_images = max_images
         self.num_threads = num_threads
         self.name = "conflict"
