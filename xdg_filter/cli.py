@@ -18,6 +18,7 @@ from xdg_filter.cli_options import (
     images_option,
     json_option,
     min_inliers_option,
+    not_zero_threads,
     scorer_option,
     threshold_option,
     xdg_model_options,
@@ -190,7 +191,7 @@ def main() -> None:
 @click.option(
     "--scorer-threads",
     type=click.IntRange(-1),
-    callback=lambda ctx, param, value: not_zero(param, value),
+    callback=not_zero_threads,
     default=1,
     show_default=True,
     help="Conflict scorer (and auto without weights): threads of its private mappings. 1 gives the same scores on every run; more (-1: all cores) maps large collections faster, but the scores can then differ between runs.",
@@ -424,10 +425,3 @@ main.add_command(report_command)
 
 if __name__ == "__main__":
     main()
-
-
-def not_zero(param, value: int) -> int:
-    """pycolmap's thread counts: -1 (all cores) or at least 1; 0 is refused (exit 2)."""
-    if value == 0:
-        raise click.BadParameter("0 threads: use 1, more, or -1 for all cores", param=param)
-    return value

@@ -108,3 +108,11 @@ def fill(cls, kw: dict, **extra):
     """``cls(**...)`` from the click keyword arguments whose names are ``cls``'s fields."""
     names = {f.name for f in dataclasses.fields(cls)}
     return cls(**{k: v for k, v in kw.items() if k in names}, **extra)
+
+
+def not_zero_threads(ctx, param, value: int) -> int:
+    """A click callback for pycolmap thread counts: -1 (all cores) or at least 1; 0 is refused
+    (exit 2)."""
+    if value == 0:
+        raise click.BadParameter("0 threads: use 1, more, or -1 for all cores", param=param)
+    return value
