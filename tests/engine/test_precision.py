@@ -80,7 +80,9 @@ def test_the_accuracy_benchmarks_fp32_parts_really_run_in_fp32(sharp_xdg, pixels
         return max(abs(a[k] - b[k]) for k in fp32)
 
     assert gap(parts["all"], fp32) <= 1e-5
-    assert gap(bf16, fp32) > 1e-4  # so the first check could tell
+    # So the first check could tell: bf16 lies well beyond its 1e-5 (1.0e-4 or more on an AMX
+    # CPU, 8.2e-5 on an AVX512F-only one, whose bf16 is emulated).
+    assert gap(bf16, fp32) > 4e-5
     assert min(gap(parts["attn"], bf16), gap(parts["attn"], fp32)) > 0
     assert min(gap(rounded, fp32), gap(rounded, bf16)) > 0
 
