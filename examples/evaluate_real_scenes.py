@@ -141,7 +141,8 @@ def evaluate_scene(
     copy_database(database, unfiltered_db)
     total = len(list((scene / "images").iterdir()))
     out = workdir / "sparse-unfiltered"
-    run_mapping(unfiltered_db, None, out, images_total=total, num_threads=2, seed=0)
+    # One mapping thread, as for the scorers: the same models, so the same table, on every run.
+    run_mapping(unfiltered_db, None, out, images_total=total, num_threads=1, seed=0)
     rows.append(summarise("unfiltered", out, scene, None))
 
     for name in scorers:
@@ -152,7 +153,7 @@ def evaluate_scene(
             dry_run=False,
             then_map=True,
             output=workdir / f"sparse-{name}",
-            num_threads=2,
+            num_threads=1,
             seed=0,
             **({} if threshold is None else {"threshold": threshold}),
         )
