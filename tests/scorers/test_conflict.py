@@ -321,3 +321,6 @@ def test_the_scorer_threads_reach_the_conflict_and_the_weight_free_scorer():
     options = ScorerOptions(scorer_threads=-1)
     assert make_scorer("conflict", options).num_threads == -1
     assert ConflictScorer().num_threads == 1 and WeightFreeScorer().num_threads == 1
+    for wrong in (0, -2):
+        with pytest.raises(ValueError, match="num_threads must be -1"):
+            ConflictScorer(num_threads=wrong)

@@ -144,6 +144,8 @@ class ConflictScorer:
             raise ValueError(f"transfer_error must be > 0 (or None), got {transfer_error}")
         if not 0.0 < contradicted_share <= 1.0:
             raise ValueError(f"contradicted_share must be in (0, 1], got {contradicted_share}")
+        if num_threads == 0 or num_threads < -1:
+            raise ValueError(f"num_threads must be -1 (all cores) or >= 1, got {num_threads}")
         self.relocalise_ratio = relocalise_ratio
         self.transfer_error = transfer_error
         self.contradicted_share = contradicted_share
