@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fcntl
+import os
 import pickle
 import shutil
 import sqlite3
@@ -68,16 +70,27 @@ SENSITIVITY = {
 
 
 def cached_scene(cache: Path, kind: str, seed: int) -> DemoScene:
+    """The scene from the cache, rendered and matched there first if it is not yet.
+
+    Two evaluations may share the cache (the comparison of cues beside a sensitivity run):
+    the build holds a lock on the scene, so the second waits and reads what the first built
+    (without it, each removed the other's half-built database and pycolmap aborted).
+    """
     folder = cache / f"{kind}_{seed}"
     record = folder / "demo.pkl"
-    if record.exists():
-        return pickle.loads(record.read_bytes())
-    if folder.exists():
-        shutil.rmtree(folder)
-    options = SceneOptions(seed=seed) if kind == "street" else ObjectSceneOptions(kind, seed)
-    demo = build_demo(folder / "scene", options)
-    record.write_bytes(pickle.dumps(demo))
-    return demo
+    cache.mkdir(parents=True, exist_ok=True)
+    with open(cache / f"{kind}_{seed}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if record.exists():
+            return pickle.loads(record.read_bytes())
+        if folder.exists():
+            shutil.rmtree(folder)
+        options = SceneOptions(seed=seed) if kind == "street" else ObjectSceneOptions(kind, seed)
+        demo = build_demo(folder / "scene", options)
+        partial = folder / "demo.pkl.partial"
+        partial.write_bytes(pickle.dumps(demo))
+        os.replace(partial, record)
+        return demo
 
 
 def leave_out(demo: DemoScene, names: list[str], workdir: Path) -> DemoScene:
