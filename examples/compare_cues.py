@@ -148,7 +148,6 @@ def loop_round(poses, edges, weight, trees: int, max_error: float, rng) -> dict[
     for _ in range(trees):
         order = np.argsort(-weight * rng.random(len(edges)))
         parent_uf = {n: n for n in nodes}
-
         tree = {n: [] for n in nodes}
         outside = []
         for k in order:
