@@ -6,13 +6,12 @@ cache), so only a fresh machine pays for them (a few minutes on 2 cores).
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
+from helpers.examples import load_example
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "evaluate_real_scenes.py"
 
 
 def scene_or_skip(name: str) -> Path:
@@ -24,10 +23,7 @@ def scene_or_skip(name: str) -> Path:
 
 @pytest.fixture(scope="module")
 def program():
-    spec = importlib.util.spec_from_file_location("evaluate_real_scenes", EXAMPLE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_example("evaluate_real_scenes")
 
 
 def evaluate(program, name: str, tmp_path, scorers=("geometric",)) -> dict[str, dict]:

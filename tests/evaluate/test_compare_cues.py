@@ -8,21 +8,14 @@ rotation loops, which is the claim the README makes about rigid twins.
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
-
-EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "compare_cues.py"
+from helpers.examples import load_example
 
 
 @pytest.fixture(scope="module")
 def cues():
-    spec = importlib.util.spec_from_file_location("compare_cues", EXAMPLE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_example("compare_cues")
 
 
 def rotation_about(axis, degrees: float) -> np.ndarray:
