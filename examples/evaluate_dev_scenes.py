@@ -164,19 +164,9 @@ def judge(demo: DemoScene, removed: list[int], workdir: Path) -> dict:
         "true removed": len(set(removed) - doppelgangers),
         # of those, the pairs with four fifths of their inliers true or more (not mixed)
         ">= 80 % true removed": sum(true_share.get(pid, 0.0) >= 0.8 for pid in removed),
-        "verdict": verdict(report),
+        "verdict": report.verdict,  # FOLDED / misplaced / split / correct
         "models": " + ".join(str(m.num_reg_images) for m in report.models) or "0",
     }
-
-
-def verdict(report) -> str:
-    """FOLDED; misplaced (some camera off, not at its twin's place); split (every camera right
-    but in several models: not repaired); correct (one model, every camera right)."""
-    if report.folded:
-        return "FOLDED"
-    if not report.correct:
-        return "misplaced"
-    return "correct" if len(report.models) == 1 else "split"
 
 
 def removed_by(p_match: dict[int, float]) -> list[int]:

@@ -69,4 +69,4 @@ def test_each_kind_folds_unfiltered_and_maps_correctly_without_its_doppelganger_
             run_mapping(folder / "database.db", demo.image_path, folder / "sparse"), demo
         )
     assert reports["plain"].folded
-    assert reports["known"].correct and len(reports["known"].models) == 1
+    assert reports["known"].one_model, reports["known"].summary()

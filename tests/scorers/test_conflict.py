@@ -164,7 +164,7 @@ def test_the_turntable_folded_unfiltered_maps_correctly_in_one_model_after_the_s
         run_mapping(filtered / "database.db", turntable.image_path, filtered / "sparse"),
         turntable,
     )
-    assert report.correct and len(report.models) == 1
+    assert report.one_model, report.summary()
     assert report.models[0].num_reg_images == len(turntable.images)
 
 
@@ -178,7 +178,7 @@ def turntable_known(turntable, tmp_path_factory):
     shutil.copy(turntable.database_path, folder / "database.db")
     neutralise_pairs(folder / "database.db", turntable.doppelganger_pair_ids)
     models = run_mapping(folder / "database.db", turntable.image_path, folder / "sparse")
-    assert fold_report(models, turntable).correct and len(models) == 1
+    assert fold_report(models, turntable).one_model
     return models[0]
 
 

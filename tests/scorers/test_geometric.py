@@ -191,7 +191,7 @@ def test_the_demo_scene_is_repaired(demo_scene, tmp_path):
         run_mapping(database, demo_scene.image_path, tmp_path / "sparse"), demo_scene
     )
     assert not report.folded, report.summary()
-    assert report.correct, report.summary()
+    assert report.one_model, report.summary()
 
 
 @pytest.mark.slow

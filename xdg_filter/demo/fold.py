@@ -19,7 +19,7 @@ import pycolmap
 from xdg_filter.demo.build import DemoScene
 
 # A camera centre further than this fraction of the copy offset from its true place, after
-# alignment, is misregistered. Measured on seeds 0-4 (offset 6 units): correct models had a
+# alignment, is misplaced. Measured on seeds 0-4 (offset 6 units): correct models had a
 # largest error of 0.003-0.012 units, folded ones a median error of 2.76 units.
 DEFAULT_TOLERANCE = 0.1
 
@@ -68,11 +68,28 @@ class FoldReport:
 
     @property
     def correct(self) -> bool:
-        """Every model is correct (separate models for the two copies are correct too)."""
+        """Every model is correct (separate models for the two copies are correct too: a
+        repair needs :attr:`one_model`)."""
         return bool(self.models) and all(model.is_correct for model in self.models)
 
+    @property
+    def one_model(self) -> bool:
+        """One model with every camera in place: what a repair must give (a fold taken apart
+        into separate models is not repaired)."""
+        return self.correct and len(self.models) == 1
+
+    @property
+    def verdict(self) -> str:
+        """FOLDED; correct (one model, every camera in place); split (every camera in place,
+        in several models); misplaced (some camera off, not at its twin's place)."""
+        if self.folded:
+            return "FOLDED"
+        if not self.correct:
+            return "misplaced"
+        return "correct" if self.one_model else "split"
+
     def summary(self) -> str:
-        verdict = "FOLDED" if self.folded else "correct" if self.correct else "misregistered"
+        verdict = self.verdict
         lines = [f"{verdict}: {len(self.models)} model(s) of {self.num_images} images"]
         for m in self.models:
             copies = " ".join(f"{k}={v}" for k, v in sorted(m.num_per_copy.items()))

@@ -29,7 +29,7 @@ class DemoResult:
     def repaired(self) -> bool:
         """Folded before; after, one model with every camera in place (a fold taken apart
         into separate models is not a repair)."""
-        return self.unfiltered.folded and self.filtered.correct and len(self.filtered.models) == 1
+        return self.unfiltered.folded and self.filtered.one_model
 
 
 def read_models(mapping) -> list[pycolmap.Reconstruction]:
