@@ -48,6 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from xdg_filter.engine import FolderImages, PairEngine  # noqa: E402
 from xdg_filter.engine.threads import set_compute_threads  # noqa: E402
 from xdg_filter.model.da3 import DA3_CONFIGS  # noqa: E402
+from xdg_filter.model.precision import cpu_has_native_bf16, precision_name, resolve_dtype  # noqa: E402
 from xdg_filter.model.preprocess import load_image, to_tensor  # noqa: E402
 from xdg_filter.model.random_weights import randomise_  # noqa: E402
 from xdg_filter.model.xdg import XDGClassifier, XDGConfig  # noqa: E402
@@ -240,7 +241,13 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, help="engine pairs per forward (default auto)")
     parser.add_argument("--cache-mem", type=int, help="engine prefix-cache bytes (default auto)")
     parser.add_argument("--workers", type=int, default=4, help="engine decode threads")
-    parser.add_argument("--dtypes", nargs="*", default=["fp32", "bf16"], help="engine dtypes")
+    parser.add_argument(
+        "--dtypes",
+        nargs="*",
+        default=["fp32", "bf16"],
+        choices=["fp32", "bf16", "fp16", "auto"],
+        help="engine dtypes (auto: what --dtype auto picks on this device)",
+    )
     parser.add_argument("--compile", action="store_true", help="also bf16/fp16 compiled")
     parser.add_argument("--peak-tflops", type=float, help="device bf16 dense peak")
     parser.add_argument("--target-ms", type=float, help="print ms/pair against this target")
@@ -254,6 +261,10 @@ def main() -> None:
     peak = peak_tflops(device, args.peak_tflops)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
     print(f"device: {name}, torch {torch.__version__}, {torch.get_num_threads()} threads")
+    if "auto" in args.dtypes:
+        picked = precision_name(resolve_dtype(device, "auto"))
+        print(f"--dtype auto here is {picked}" + native_bf16_note(device))
+        args.dtypes = list(dict.fromkeys(picked if d == "auto" else d for d in args.dtypes))
     header = ["config", "graph", "path", "ms/pair", "pairs/s", "peak-MiB", "TFLOP/s", "%roof"]
     header += ["max|dp|", "speedup"]
     header += ["%peak"] if device.type == "cuda" else []
@@ -338,6 +349,14 @@ def main() -> None:
 
 
 _DTYPE = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def native_bf16_note(device: torch.device) -> str:
+    if device.type != "cpu":
+        return ""
+    if cpu_has_native_bf16():
+        return " (this CPU has AMX-BF16 or AVX512-BF16)"
+    return " (this CPU has neither AMX-BF16 nor AVX512-BF16: bf16 would be emulated, slower)"
 
 
 def _ratio(results, faster: str, slower: str) -> float | None:
