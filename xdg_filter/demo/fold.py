@@ -89,8 +89,7 @@ class FoldReport:
         return "correct" if self.one_model else "split"
 
     def summary(self) -> str:
-        verdict = self.verdict
-        lines = [f"{verdict}: {len(self.models)} model(s) of {self.num_images} images"]
+        lines = [f"{self.verdict}: {len(self.models)} model(s) of {self.num_images} images"]
         for m in self.models:
             copies = " ".join(f"{k}={v}" for k, v in sorted(m.num_per_copy.items()))
             lines.append(
