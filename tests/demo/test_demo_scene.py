@@ -14,7 +14,7 @@ from xdg_filter.demo.build import (
     run_mapping,
     write_known_scores,
 )
-from xdg_filter.demo.fold import FoldReport, fold_report, similarity_from_poses
+from xdg_filter.demo.fold import FoldReport, ModelFold, fold_report, similarity_from_poses
 from xdg_filter.demo.scene import SceneOptions, make_scene
 
 
@@ -90,6 +90,28 @@ def test_similarity_from_poses_recovers_a_known_transform_from_collinear_centres
 
 
 @pytest.mark.slow
+def test_the_verdict_tells_a_repair_from_a_fold_taken_apart():
+    def model(index, errors, copies, twin=0):
+        return ModelFold(index, len(errors), copies, errors, twin, tolerance=0.6)
+
+    right_a = model(0, {"a1": 0.01, "a2": 0.02}, {"A": 2})
+    right_b = model(1, {"b1": 0.01, "b2": 0.03}, {"B": 2})
+    folded = model(0, {"a1": 0.01, "b1": 5.9}, {"A": 1, "B": 1}, twin=1)
+    off = model(0, {"a1": 0.01, "a2": 1.2}, {"A": 2})
+    cases = {
+        "correct": FoldReport([right_a], 2),
+        "split": FoldReport([right_a, right_b], 4),  # every camera right, but two models
+        "FOLDED": FoldReport([folded, right_b], 4),
+        "misplaced": FoldReport([off], 2),
+    }
+    for verdict, report in cases.items():
+        assert report.verdict == verdict
+        assert report.summary().startswith(f"{verdict}: ")
+        assert report.one_model == (verdict == "correct")
+    assert cases["split"].correct  # every model right: what a repair alone does not mean
+    assert not FoldReport([], 2).one_model and FoldReport([], 2).verdict == "no model"
+
+
 def test_images_of_both_copies_are_rendered(demo_scene):
     copies = [image.copy for image in demo_scene.images.values()]
     assert copies.count("A") >= 8 and copies.count("B") >= 8

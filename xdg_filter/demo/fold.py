@@ -81,7 +81,10 @@ class FoldReport:
     @property
     def verdict(self) -> str:
         """FOLDED; correct (one model, every camera in place); split (every camera in place,
-        in several models); misplaced (some camera off, not at its twin's place)."""
+        in several models); misplaced (some camera off, not at its twin's place); no model
+        (nothing registered)."""
+        if not self.models:
+            return "no model"
         if self.folded:
             return "FOLDED"
         if not self.correct:
