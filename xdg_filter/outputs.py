@@ -21,7 +21,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from xdg_filter.colmap.sqlite_files import side_files
+from xdg_filter.colmap.sqlite_files import folder_target_problem, side_files
 from xdg_filter.colmap.undo_log import lock_path, undo_log_path
 from xdg_filter.defaults import score_store_path
 from xdg_filter.errors import OutputError, UsageError
@@ -145,17 +145,9 @@ def check_own_sqlite(real: str, where: str) -> None:
 
 
 def check_folder_target(real: str, where: str) -> None:
-    if os.path.exists(real) and not os.path.isdir(real):
-        raise UsageError(f"{where}: is a file; give a folder")
-    existing = real
-    while not os.path.exists(existing):
-        existing = os.path.dirname(existing)
-    if not os.path.isdir(existing):
-        raise UsageError(f"{where}: cannot create the model folder ({existing} is a file)")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise UsageError(
-            f"{where}: cannot create the model folder (the folder {existing} is read-only)"
-        )
+    problem = folder_target_problem(real)
+    if problem:
+        raise UsageError(f"{where}: {problem}")
 
 
 def write_atomic(path: Path, data: bytes | str, *, option: str) -> None:

@@ -128,7 +128,9 @@ def check_run_outputs(options: FilterOptions) -> None:
     if options.then_map:
         check_model_output(options.map_output, options.overwrite)
         if options.compare:
-            check_model_output(options.unfiltered_output, options.overwrite)
+            check_model_output(
+                options.unfiltered_output, options.overwrite, "--output (unfiltered)"
+            )
 
 
 @dataclass(frozen=True)

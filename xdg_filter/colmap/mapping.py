@@ -19,7 +19,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from xdg_filter.colmap.sqlite_files import open_read_only
+from xdg_filter.colmap.sqlite_files import folder_target_problem, open_read_only
 from xdg_filter.errors import MappingError, UsageError
 
 MAPPERS = ("incremental", "global")
@@ -168,16 +168,14 @@ def foreign_models(output: Path) -> list[str]:
     return foreign
 
 
-def check_model_output(output: Path, overwrite: bool) -> None:
-    """Before anything is scored: --output is a folder we may write, holding no numbered
-    model folder that this tool did not write (unless ``overwrite``)."""
-    if output.exists() and not output.is_dir():
-        raise UsageError(f"{output}: --output must be a folder, and this is a file")
-    parent = output if output.exists() else output.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise UsageError(f"{output}: cannot write there (the folder {parent} is read-only)")
+def check_model_output(output: Path, overwrite: bool, option: str = "--output") -> None:
+    """Before anything is scored: ``output`` is a folder we may create or write
+    (:func:`~xdg_filter.colmap.sqlite_files.folder_target_problem`, the check every folder
+    output gets), holding no numbered model folder that this tool did not write (unless
+    ``overwrite``)."""
+    problem = folder_target_problem(os.path.realpath(output))
+    if problem:
+        raise UsageError(f"{option} {output}: {problem}")
     foreign = foreign_models(output)
     if foreign and not overwrite:
         raise UsageError(

@@ -89,6 +89,21 @@ def check_can_write(path: Path) -> None:
         )
 
 
+def folder_target_problem(path: str) -> str | None:
+    """Why no model folder can be created or written at ``path`` (an absolute, resolved path),
+    or None: it is a file, or the nearest existing folder above it is a file or read-only."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        return "is a file; give a folder"
+    existing = path
+    while not os.path.exists(existing) and os.path.dirname(existing) != existing:
+        existing = os.path.dirname(existing)
+    if not os.path.isdir(existing):
+        return f"cannot create the model folder ({existing} is a file)"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"cannot create the model folder (the folder {existing} is read-only)"
+    return None
+
+
 def connect(
     path: Path, *, writable: bool, lock_timeout: float, immutable: bool = False
 ) -> sqlite3.Connection:
