@@ -89,7 +89,6 @@ def test_similarity_from_poses_recovers_a_known_transform_from_collinear_centres
     np.testing.assert_allclose(t, translation, atol=1e-9)
 
 
-@pytest.mark.slow
 def test_the_verdict_tells_a_repair_from_a_fold_taken_apart():
     def model(index, errors, copies, twin=0):
         return ModelFold(index, len(errors), copies, errors, twin, tolerance=0.6)
@@ -112,6 +111,7 @@ def test_the_verdict_tells_a_repair_from_a_fold_taken_apart():
     assert not FoldReport([], 2).one_model and FoldReport([], 2).verdict == "no model"
 
 
+@pytest.mark.slow
 def test_images_of_both_copies_are_rendered(demo_scene):
     copies = [image.copy for image in demo_scene.images.values()]
     assert copies.count("A") >= 8 and copies.count("B") >= 8
