@@ -45,6 +45,7 @@ import numpy as np
 import pycolmap
 
 from xdg_filter.colmap.database import ColmapDatabase, camera_model_name
+from xdg_filter.evaluate.pairs import roc_auc as pair_roc_auc
 from xdg_filter.scorers.base import ScoringInputs
 from xdg_filter.scorers.conflict import ConflictScorer
 from xdg_filter.scorers.geometric import GeometricScorer
@@ -232,11 +233,11 @@ def translation_triplets(poses, max_error: float) -> dict[tuple, float]:
 
 
 def roc_auc(true_scores: np.ndarray, dg_scores: np.ndarray) -> float:
+    """The project's ROC AUC (ties count half), NaN when a scene lacks one of the labels."""
     if not len(true_scores) or not len(dg_scores):
         return float("nan")
-    greater = (true_scores[:, None] > dg_scores[None, :]).mean()
-    ties = (true_scores[:, None] == dg_scores[None, :]).mean()
-    return float(greater + ties / 2)
+    labels = np.r_[np.ones(len(true_scores), int), np.zeros(len(dg_scores), int)]
+    return pair_roc_auc(labels, np.r_[true_scores, dg_scores])
 
 
 def kept_at(true_scores: np.ndarray, dg_scores: np.ndarray, keep: float) -> int:
