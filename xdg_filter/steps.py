@@ -22,9 +22,9 @@ from xdg_filter.colmap.edit import (
 )
 from xdg_filter.colmap.mapping import (
     MappingResult,
-    check_model_output,
     copy_database,
     database_tables,
+    refuse_foreign_models,
     run_mapping,
 )
 from xdg_filter.defaults import DEFAULT_LOCK_TIMEOUT, DEFAULT_MIN_INLIERS, DEFAULT_THRESHOLD
@@ -125,12 +125,10 @@ def check_run_outputs(options: FilterOptions) -> None:
         )
         if problem:
             raise UsageError(problem)
-    if options.then_map:
-        check_model_output(options.map_output, options.overwrite)
+    if options.then_map:  # check_outputs has checked them as folders we may write
+        refuse_foreign_models(options.map_output, options.overwrite)
         if options.compare:
-            check_model_output(
-                options.unfiltered_output, options.overwrite, "--output (unfiltered)"
-            )
+            refuse_foreign_models(options.unfiltered_output, options.overwrite)
 
 
 @dataclass(frozen=True)

@@ -18,11 +18,12 @@ def test_a_file_is_refused_as_a_model_folder(tmp_path):
     assert target.read_text() == "not a folder\n"
 
 
-def test_a_folder_below_a_file_is_refused_with_the_option_named(tmp_path):
+def test_a_folder_below_a_file_is_refused(tmp_path):
     blocker = tmp_path / "notes.txt"
     blocker.write_text("mine\n")
-    with pytest.raises(UsageError, match=r"--output \(unfiltered\) .*notes\.txt is a file\)"):
-        check_model_output(blocker / "sparse", False, "--output (unfiltered)")
+    with pytest.raises(UsageError, match=r"^--output .*: cannot create .*notes\.txt is a file\)"):
+        check_model_output(blocker / "sparse", overwrite=False)
+    assert blocker.read_text() == "mine\n"
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root may write into a read-only folder")

@@ -168,14 +168,20 @@ def foreign_models(output: Path) -> list[str]:
     return foreign
 
 
-def check_model_output(output: Path, overwrite: bool, option: str = "--output") -> None:
-    """Before anything is scored: ``output`` is a folder we may create or write
+def check_model_output(output: Path, overwrite: bool) -> None:
+    """Before a library caller's mapping: ``output`` is a folder we may create or write
     (:func:`~xdg_filter.colmap.sqlite_files.folder_target_problem`, the check every folder
-    output gets), holding no numbered model folder that this tool did not write (unless
-    ``overwrite``)."""
+    output of a filter run gets) that holds no foreign model folder
+    (:func:`refuse_foreign_models`)."""
     problem = folder_target_problem(os.path.realpath(output))
     if problem:
-        raise UsageError(f"{option} {output}: {problem}")
+        raise UsageError(f"--output {output}: {problem}")
+    refuse_foreign_models(output, overwrite)
+
+
+def refuse_foreign_models(output: Path, overwrite: bool) -> None:
+    """``output`` holds no numbered model folder that this tool did not write (unless
+    ``overwrite``)."""
     foreign = foreign_models(output)
     if foreign and not overwrite:
         raise UsageError(
