@@ -315,6 +315,26 @@ def test_zero_scorer_threads_are_refused_with_a_usage_error(synthetic):
     assert "use 1, more, or -1 for all cores" in run.stderr
 
 
+@pytest.mark.parametrize("scorer", ["geometric", "xdg", "file"])
+def test_scorer_threads_for_a_scorer_that_maps_nothing_are_refused(synthetic, scorer, tmp_path):
+    """Silently ignored, the option would promise a speed-up (or a reproducibility trade) that
+    never happens; a usage error (exit 2) says which scorers map."""
+    from helpers.clirun import xdg
+
+    before = synthetic.database.read_bytes()
+    scores = tmp_path / "s.tsv"
+    scores.write_text("")
+    extra = ("--scores", scores) if scorer == "file" else ()
+    run = xdg(synthetic.database, "--scorer", scorer, "--scorer-threads", "2", *extra)
+    assert run.exit_code == 2, run.stderr
+    assert f"--scorer {scorer} maps nothing" in run.stderr
+    assert "--scorer conflict, or auto without weights" in run.stderr
+    # Score files alone (auto reads them) map nothing either.
+    run = xdg(synthetic.database, "--scores", scores, "--scorer-threads", "-1")
+    assert run.exit_code == 2 and "--scorer file maps nothing" in run.stderr
+    assert synthetic.database.read_bytes() == before
+
+
 def test_the_scorer_threads_reach_the_conflict_and_the_weight_free_scorer():
     from xdg_filter.scorers.weight_free import WeightFreeScorer
 

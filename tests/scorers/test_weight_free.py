@@ -47,7 +47,12 @@ def test_past_its_image_limit_it_runs_the_geometric_scorer_and_says_so(synthetic
     assert scorer.name == "geometric"
     assert f"span {len(images)} images (> {len(images) - 1})" in scorer.note
     assert "--scorer conflict" in scorer.note
+    assert "--scorer-threads" not in scorer.note
     assert set(scores.p_match) == {c.pair_id for c in inputs.candidates}
+    # Threads asked for its mappings did nothing here: the note says so.
+    scorer = WeightFreeScorer(max_images=len(images) - 1, num_threads=2)
+    scorer.score(inputs)
+    assert "--scorer-threads 2 did not apply (nothing was mapped)" in scorer.note
 
 
 def test_the_command_line_default_reports_the_scorer_that_ran(no_weights, synthetic):

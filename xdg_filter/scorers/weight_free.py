@@ -41,6 +41,8 @@ class WeightFreeScorer:
                 f"(> {self.max_images}): a first reconstruction of them would take hours, so "
                 f"the graph-only geometric scorer ran (--scorer conflict maps anyway)"
             )
+            if self.num_threads != 1:
+                why += f"; --scorer-threads {self.num_threads} did not apply (nothing was mapped)"
         scores = scorer.score(inputs)
         self.name, self.note = scorer.name, f"{why}; {scorer.note}"
         self.details = dict(getattr(scorer, "details", {}))
