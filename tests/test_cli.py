@@ -212,6 +212,37 @@ def test_read_only_database_can_still_be_dry_run(synthetic, scores_file):
     assert result.exit_code == 0
 
 
+def test_a_database_in_a_read_only_folder_is_refused_and_can_still_be_dry_run(
+    synthetic, scores_file, tmp_path
+):
+    """The file is writable but its folder is not: SQLite's journal and the undo log could not
+    be written beside it, so the edit is refused before anything is scored (exit 7). Run by a
+    process the folder's mode binds (root: in a user namespace without root's capabilities)."""
+    import shutil
+
+    from helpers.unprivileged import read_only_folder, run_unprivileged, why_not_unprivileged
+
+    folder = tmp_path / "shelf"
+    folder.mkdir()
+    database = folder / "database.db"
+    shutil.copyfile(synthetic.database, database)
+    before = file_hash(database)
+    read_only_folder(folder)
+    try:
+        if (why := why_not_unprivileged(folder)) is not None:
+            pytest.skip(why)
+        run = run_unprivileged(["-m", "xdg_filter", database, "--scores", scores_file])
+        assert run.returncode == ExitCode.DATABASE_READ_ONLY, run.stderr
+        assert f"{folder}: the folder is read-only" in run.stderr and "--dry-run" in run.stderr
+        assert "Traceback" not in run.stderr
+        run = run_unprivileged(["-m", "xdg_filter", database, "--scores", scores_file, "--dry-run"])
+        assert run.returncode == 0, run.stderr
+        assert sorted(p.name for p in folder.iterdir()) == ["database.db"]
+        assert file_hash(database) == before
+    finally:
+        folder.chmod(0o700)
+
+
 def test_locked_database_gives_its_exit_code_and_is_unchanged(synthetic, scores_file):
     before = row_hashes(synthetic.database)
     holder = hold_write_lock(synthetic.database)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-
 import pytest
 
 from xdg_filter.colmap.mapping import check_model_output
@@ -26,16 +24,43 @@ def test_a_folder_below_a_file_is_refused(tmp_path):
     assert blocker.read_text() == "mine\n"
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root may write into a read-only folder")
-def test_a_read_only_folder_is_refused(tmp_path):
-    parent = tmp_path / "locked"
-    parent.mkdir()
-    parent.chmod(0o500)
+def test_a_read_only_folder_is_refused(synthetic, scores_file, tmp_path):
+    """Checked by a process that the folder's mode binds (root runs it in a user namespace
+    without root's capabilities, since root may write anywhere): the library's check, then the
+    command line, which refuses the run before scoring (exit 2) and leaves the database as it
+    was."""
+    from helpers.synthetic import row_hashes
+    from helpers.unprivileged import read_only_folder, run_unprivileged, why_not_unprivileged
+
+    locked = read_only_folder(tmp_path / "locked")
     try:
-        with pytest.raises(UsageError, match="is read-only"):
-            check_model_output(parent / "new" / "sparse", overwrite=False)
+        if (why := why_not_unprivileged(locked)) is not None:
+            pytest.skip(why)
+        check = (
+            "from pathlib import Path\n"
+            "from xdg_filter.colmap.mapping import check_model_output\n"
+            "from xdg_filter.errors import UsageError\n"
+            "try:\n"
+            f"    check_model_output(Path({str(locked / 'new' / 'sparse')!r}), overwrite=False)\n"
+            "except UsageError as err:\n"
+            "    print(err)\n"
+        )
+        run = run_unprivileged(["-c", check])
+        assert run.returncode == 0, run.stderr
+        assert f"(the folder {locked} is read-only)" in run.stdout
+
+        before = row_hashes(synthetic.database)
+        run = run_unprivileged(
+            ["-m", "xdg_filter", synthetic.database, "--scores", scores_file, "--then-map"]
+            + ["--output", locked / "new" / "sparse"]
+        )
+        assert run.returncode == 2, run.stderr
+        assert f"cannot create the model folder (the folder {locked} is read-only)" in run.stderr
+        assert "Traceback" not in run.stderr
+        assert row_hashes(synthetic.database) == before
+        assert not (locked / "new").exists()
     finally:
-        parent.chmod(0o700)
+        locked.chmod(0o700)
 
 
 def test_numbered_folders_this_tool_did_not_write_need_overwrite(tmp_path):
