@@ -412,8 +412,9 @@ def check_usage(kw: dict) -> None:
         usage("--overwrite only applies to --then-map (the model folders in --output)")
     if kw["do_undo"] and (kw["then_map"] or kw["scores_out"] or kw["pairs_out"] or kw["graph_png"]):
         usage("--undo restores the database only; it writes no outputs and maps nothing")
-    if kw["scorer_threads"] != 1 and (kw["scorer"] in ("geometric", "xdg", "file") or kw["scores"]):
-        scorer = "file" if kw["scores"] else kw["scorer"]
+    # --scores makes auto the file scorer (with conflict they are refused as they are without).
+    scorer = "file" if kw["scores"] and kw["scorer"] == "auto" else kw["scorer"]
+    if kw["scorer_threads"] != 1 and scorer in ("geometric", "xdg", "file"):
         usage(
             f"--scorer-threads sets the threads of the conflict scorer's own mappings "
             f"(--scorer conflict, or auto without weights); --scorer {scorer} maps nothing"

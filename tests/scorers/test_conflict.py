@@ -332,6 +332,11 @@ def test_scorer_threads_for_a_scorer_that_maps_nothing_are_refused(synthetic, sc
     # Score files alone (auto reads them) map nothing either.
     run = xdg(synthetic.database, "--scores", scores, "--scorer-threads", "-1")
     assert run.exit_code == 2 and "--scorer file maps nothing" in run.stderr
+    # The conflict scorer given score files is refused for those, not for its threads.
+    run = xdg(
+        synthetic.database, "--scorer", "conflict", "--scores", scores, "--scorer-threads", "2"
+    )
+    assert run.exit_code == 9 and "only read by --scorer file (not conflict)" in run.stderr
     assert synthetic.database.read_bytes() == before
 
 
