@@ -194,6 +194,60 @@ def test_then_map_never_touches_what_it_did_not_write(synthetic, scores_file, tm
     assert (out / "README.txt").read_text() == "my notes\n"
 
 
+@pytest.mark.parametrize("inside", ["database", "images", "scores_out"])
+def test_overwrite_never_replaces_a_model_folder_holding_the_database_or_the_images(
+    synthetic, scores_file, tmp_path, inside
+):
+    """--overwrite consents to replacing models: a numbered folder of --output that holds the
+    database (its undo log goes with it), the image folder or another output of the run is
+    refused before scoring, --overwrite or not."""
+    out = tmp_path / "models"
+    (out / "0").mkdir(parents=True)
+    database, images, extra = synthetic.database, None, ()
+    if inside == "database":
+        database = out / "0" / "database.db"
+        shutil.copy(synthetic.database, database)
+    elif inside == "images":
+        images = out / "0" / "images"
+        images.mkdir()
+        (images / "keep.jpg").write_bytes(b"a photo")
+        extra = ("--images", images)
+    else:
+        extra = ("--scores-out", out / "0" / "scores.tsv")
+    before = state(database)
+    result = xdg(
+        database, "--scores", scores_file, "--then-map", "--output", out, "--overwrite", *extra
+    )
+    assert result.exit_code == ExitCode.USAGE, result.stderr
+    assert (
+        "its model folder 0/ holds" in result.stderr and "Choose another --output" in result.stderr
+    )
+    assert state(database) == before
+    if images is not None:
+        assert (images / "keep.jpg").read_bytes() == b"a photo"
+
+
+def test_the_report_folder_holds_no_other_output(synthetic, scores_file, tmp_path):
+    """A report replaces its own pairs/ pictures: another output inside an earlier report's
+    folder would be deleted after being written (and still listed in the JSON)."""
+    report = tmp_path / "R"
+    assert (
+        xdg(
+            synthetic.database, "--scores", scores_file, "--dry-run", "--report", report, "-q"
+        ).exit_code
+        == 0
+    )
+    for extra in (
+        ("--dry-run", "--pairs-out", report / "pairs" / "mine"),
+        ("--then-map", "--output", report / "pairs"),
+    ):
+        result = xdg(synthetic.database, "--scores", scores_file, "--report", report, *extra)
+        assert result.exit_code == ExitCode.USAGE, result.stderr
+        assert "choose a new folder" in result.stderr
+    assert not (report / "pairs" / "mine.kept.txt").exists()
+    assert not (report / "pairs" / "0").exists()
+
+
 # -- undo knows its database -----------------------------------------------------------------
 
 

@@ -92,6 +92,25 @@ def check_outputs(outputs: Sequence[Output], protected: dict[str, str]) -> None:
             check_file_target(out, real, where)
 
 
+def check_models_hold_nothing(output: Path, option: str, guarded: dict[str, str]) -> None:
+    """Refuse (exit 2) an ``output`` whose numbered folders, the ones a mapping replaces,
+    hold one of the ``guarded`` paths (real path -> what it is): ``--overwrite`` consents to
+    replacing models, never to deleting the database, its undo log or the images with them."""
+    real = Path(os.path.realpath(output))
+    if not real.is_dir():
+        return
+    for entry in sorted(real.iterdir()):
+        if not entry.name.isdigit() or entry.is_symlink() or not entry.is_dir():
+            continue  # a link is replaced, not followed
+        for path, what in guarded.items():
+            target = Path(path)
+            if target == entry or entry in target.parents:
+                raise UsageError(
+                    f"{option} {output}: its model folder {entry.name}/ holds {what} "
+                    f"({path}); replacing the models would delete it. Choose another {option}"
+                )
+
+
 def check_file_target(out: Output, real: str, where: str) -> None:
     if out.suffixes and not real.lower().endswith(out.suffixes):
         raise UsageError(f"{where}: unsupported file type; use one of {', '.join(out.suffixes)}")

@@ -9,6 +9,7 @@ Every path a run will write is checked before anything is scored (:mod:`xdg_filt
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -31,7 +32,13 @@ from xdg_filter.defaults import DEFAULT_LOCK_TIMEOUT, DEFAULT_MIN_INLIERS, DEFAU
 from xdg_filter.errors import ImageError, MappingError, ScoresError, UsageError
 from xdg_filter.faults import pause_point
 from xdg_filter.graph import Components, connected_components, split_warnings
-from xdg_filter.outputs import PICTURE_SUFFIXES, Output, check_outputs, protected_files
+from xdg_filter.outputs import (
+    PICTURE_SUFFIXES,
+    Output,
+    check_models_hold_nothing,
+    check_outputs,
+    protected_files,
+)
 from xdg_filter.scorers.base import PairScores, Scorer, ScoringInputs
 from xdg_filter.scorers.file import check_tsv_safe, format_scores
 
@@ -115,20 +122,38 @@ def planned_outputs(options: FilterOptions) -> list[Output]:
 def check_run_outputs(options: FilterOptions) -> None:
     """Refuse (exit 2) before anything is scored any output that is unsafe or unwritable."""
     protected = protected_files(options.database, None, options.reads)
-    check_outputs(planned_outputs(options), protected)
+    planned = planned_outputs(options)
+    check_outputs(planned, protected)
     if options.report is not None:
         from xdg_filter.html_report import report_dir_problem
 
-        files = [options.score_store, options.scores_out, options.graph_png, *options.reads]
+        # The report replaces what it wrote before inside its folder: no other output and
+        # nothing read may live there.
+        files = [options.score_store, *options.reads]
+        files += [out.path for out in planned if out.option != "--report"]
         problem = report_dir_problem(
             options.report, options.database, options.images, [p for p in files if p]
         )
         if problem:
             raise UsageError(problem)
     if options.then_map:  # check_outputs has checked them as folders we may write
-        refuse_foreign_models(options.map_output, options.overwrite)
-        if options.compare:
-            refuse_foreign_models(options.unfiltered_output, options.overwrite)
+        guarded = dict(protected)
+        if options.images is not None:
+            guarded[os.path.realpath(options.images)] = "the image folder"
+        for out in planned:
+            if not out.folder or out.option == "--report":
+                guarded.setdefault(os.path.realpath(out.path), f"the {out.option} output")
+        for option, output in model_outputs(options):
+            check_models_hold_nothing(output, option, guarded)
+            refuse_foreign_models(output, options.overwrite)
+
+
+def model_outputs(options: FilterOptions) -> list[tuple[str, Path]]:
+    """(option, folder) of every model folder a --then-map run replaces models in."""
+    folders = [("--output", options.map_output)]
+    if options.compare:
+        folders.append(("--output (unfiltered)", options.unfiltered_output))
+    return folders
 
 
 @dataclass(frozen=True)
