@@ -248,6 +248,40 @@ def test_the_report_folder_holds_no_other_output(synthetic, scores_file, tmp_pat
     assert not (report / "pairs" / "0").exists()
 
 
+def test_a_database_reached_through_a_symlink_keeps_one_undo_log(synthetic, scores_file, tmp_path):
+    """The undo log and its lock live beside the file itself: a run through a link and an
+    undo through the real path (or the other way round) see the same runs."""
+    link = tmp_path / "elsewhere" / "link.db"
+    link.parent.mkdir()
+    link.symlink_to(synthetic.database)
+    before = row_hashes(synthetic.database)
+    assert xdg(link, "--scores", scores_file, "-q").exit_code == 0
+    assert undo_log_path(link) == undo_log_path(synthetic.database)
+    assert sorted(p.name for p in link.parent.iterdir()) == ["link.db"]
+    result = xdg(synthetic.database, "--undo", "-q")
+    assert result.exit_code == 0, result.stderr
+    assert row_hashes(synthetic.database) == before
+
+
+def test_no_output_replaces_an_sqlite_file_under_another_name(synthetic, scores_file, tmp_path):
+    """A hard link gives the database a second name, and with it a second undo-log name: an
+    output aimed at the first name's undo log must not replace it (nor any database)."""
+    hard = tmp_path / "hard.db"
+    os.link(synthetic.database, hard)
+    assert xdg(synthetic.database, "--scores", scores_file, "-q").exit_code == 0
+    log = undo_log_path(synthetic.database)
+    kept = log.read_bytes()
+    for option in ("--scores-out", "--graph-png"):
+        target = log if option == "--scores-out" else tmp_path / "other.png"
+        if option == "--graph-png":
+            shutil.copy(synthetic.database, target)  # a database with a picture's name
+        result = xdg(hard, "--scores", scores_file, "--dry-run", option, target)
+        assert result.exit_code == ExitCode.USAGE, result.stderr
+        assert "exists and is an SQLite database" in result.stderr
+    assert log.read_bytes() == kept
+    assert xdg(synthetic.database, "--undo", "-q").exit_code == 0
+
+
 # -- undo knows its database -----------------------------------------------------------------
 
 

@@ -129,11 +129,26 @@ def check_file_target(out: Output, real: str, where: str) -> None:
             raise UsageError(f"{where}: the file is read-only")
         if out.sqlite:
             check_own_sqlite(real, where)
+        elif is_sqlite_file(real):
+            # Some database or undo log under another name (a hard link, say): never a
+            # text file or a picture to replace.
+            raise UsageError(
+                f"{where}: exists and is an SQLite database (a COLMAP database or an undo "
+                "log?), not a file this option writes; choose another path"
+            )
     parent = os.path.dirname(real)
     if not os.path.isdir(parent):
         raise UsageError(f"{where}: the folder {parent} does not exist")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise UsageError(f"{where}: the folder {parent} is read-only")
+
+
+def is_sqlite_file(real: str) -> bool:
+    try:
+        with open(real, "rb") as handle:
+            return handle.read(16) == b"SQLite format 3\x00"
+    except OSError:
+        return False
 
 
 def check_own_sqlite(real: str, where: str) -> None:

@@ -50,11 +50,15 @@ class RemoveMode(str, Enum):
 
 
 def undo_log_path(database: Path) -> Path:
-    return database.with_name(database.name + UNDO_SUFFIX)
+    """Beside the file itself: a database reached through a symlink keeps one undo log (and
+    one lock) whichever name reaches it."""
+    real = Path(os.path.realpath(database))
+    return real.with_name(real.name + UNDO_SUFFIX)
 
 
 def lock_path(database: Path) -> Path:
-    return database.with_name(database.name + LOCK_SUFFIX)
+    real = Path(os.path.realpath(database))
+    return real.with_name(real.name + LOCK_SUFFIX)
 
 
 class RunLocks:
