@@ -3,6 +3,7 @@ tool did not write, undo logs of other databases, honest dry runs and interrupts
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -10,6 +11,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from helpers.clirun import xdg, xdg_json, xdg_process
@@ -390,6 +392,46 @@ def test_ctrl_c_while_mapping_after_the_edit_says_the_edit_committed(
     assert "not edited" not in stderr and "unchanged" not in stderr
     result = xdg_process(synthetic.database, "--undo")
     assert result.returncode == 0 and "restored 4 pair(s)" in result.stderr
+
+
+def interrupt_at_summary(database, *args, state: str) -> subprocess.CompletedProcess:
+    """Run ``xdg-filter DATABASE ARGS``; once the undo log says its run is ``state`` (the
+    work committed, the process standing before its summary), Ctrl-C."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "xdg_filter", str(database), *map(str, args)],
+        env={**os.environ, "XDG_FILTER_PAUSE": "before-summary:30"},
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    log = undo_log_path(Path(database))
+    deadline = time.monotonic() + 60
+    while proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+        with contextlib.suppress(sqlite3.Error):
+            conn = sqlite3.connect(f"{log.as_uri()}?mode=ro", uri=True)
+            try:
+                if conn.execute("SELECT 1 FROM runs WHERE state = ?", (state,)).fetchone():
+                    break
+            finally:
+                conn.close()
+    time.sleep(0.5)  # past the commit's last bookkeeping, into the pause
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, "", stderr)
+
+
+def test_ctrl_c_after_a_committed_edit_or_undo_says_it_committed(synthetic, scores_file):
+    """An interrupt that lands after the commit (closing the database, printing the summary)
+    must not claim "unchanged": a user who believed it would undo the run before."""
+    result = interrupt_at_summary(synthetic.database, "--scores", scores_file, state="applied")
+    assert result.returncode == ExitCode.INTERRUPTED, result.stderr
+    assert "interrupted after the edit committed: 4 pair(s) removed as run 1" in result.stderr
+    assert "unchanged" not in result.stderr and "--undo" in result.stderr
+    result = interrupt_at_summary(synthetic.database, "--undo", state="undone")
+    assert result.returncode == ExitCode.INTERRUPTED, result.stderr
+    assert "interrupted after the undo committed: 4 pair(s) of run 1 restored" in result.stderr
+    assert "unchanged" not in result.stderr
+    result = xdg_process(synthetic.database, "--undo")
+    assert result.returncode == ExitCode.UNDO and "nothing to undo" in result.stderr
 
 
 def test_a_full_disk_during_the_edit_is_a_clean_error_and_nothing_is_edited(synthetic, scores_file):

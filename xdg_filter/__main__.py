@@ -1,5 +1,5 @@
 """``python -m xdg_filter`` (also what torchrun launches)."""
 
-from xdg_filter.cli import main
+from xdg_filter.cli import run_cli
 
-main()
+run_cli()

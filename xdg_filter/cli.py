@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import os
+import signal
+import sys
 from pathlib import Path
 
 import click
@@ -25,12 +29,13 @@ from xdg_filter.cli_options import (
 )
 from xdg_filter.cli_report import report_command
 from xdg_filter.cli_train import train
-from xdg_filter.colmap.edit import RemoveMode
+from xdg_filter.colmap.edit import RemoveMode, commit_mark, committed_here
 from xdg_filter.colmap.mapping import MAPPERS
 from xdg_filter.defaults import COMPILE_MIN_PAIRS, DEFAULT_LOCK_TIMEOUT, DEFAULT_THRESHOLD
 from xdg_filter.distributed import DistributedScorer, Worker
 from xdg_filter.errors import Interrupted, MappingError, XdgFilterError, exit_code_table
 from xdg_filter.evaluate.sweep import format_sweep_table
+from xdg_filter.faults import pause_point
 from xdg_filter.pipeline import (
     FilterOptions,
     run,
@@ -80,6 +85,30 @@ class FilterGroup(click.Group):
 
     def format_help(self, ctx, formatter):
         self.commands["filter"].format_help(ctx, formatter)
+
+
+def run_cli() -> None:
+    """The console script (and ``python -m xdg_filter``): the command, then an exit that a
+    Ctrl-C cannot turn into a failure. Once the command has decided its exit status, an
+    interrupt during interpreter shutdown printed a traceback from torch's finalisers, or
+    ended the process by SIGINT after a run that had succeeded; now it exits at once with the
+    status decided (the output flushed first)."""
+    status = 1
+    try:
+        main()
+        status = 0
+    except SystemExit as done:
+        status = done.code if isinstance(done.code, int) else (0 if done.code is None else 1)
+        raise
+    finally:
+
+        def exit_now(*_):
+            for stream in (sys.stdout, sys.stderr):
+                with contextlib.suppress(Exception):
+                    stream.flush()
+            os._exit(status)
+
+        signal.signal(signal.SIGINT, exit_now)
 
 
 @click.group(cls=FilterGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -253,6 +282,7 @@ def main() -> None:
 def filter_command(database, **kw) -> None:
     """Parse, then hand over to the handler of the mode asked for."""
     quiet, as_json = kw.pop("quiet"), kw.pop("as_json")
+    mark = commit_mark()
     check_usage(kw)
     try:
         if kw["do_undo"]:
@@ -282,8 +312,16 @@ def filter_command(database, **kw) -> None:
     except XdgFilterError as err:
         fail(err)
     except KeyboardInterrupt:
-        # run() says what the edit did once it has begun; a bare Ctrl-C comes from before it.
-        fail(Interrupted("interrupted before the edit: the database is unchanged"))
+        # run() says what the edit did once it has begun; a bare Ctrl-C comes from before it,
+        # or after a commit this process made (printing the summary, say): it says which.
+        last = committed_here(mark)
+        fail(
+            Interrupted(
+                last.interrupted()
+                if last is not None
+                else "interrupted before the edit: the database is unchanged"
+            )
+        )
 
 
 def scored_handler(options, kw, scorer_options, worker, *, quiet: bool, as_json: bool) -> None:
@@ -307,6 +345,7 @@ def filter_handler(options: FilterOptions, make, *, quiet: bool, as_json: bool) 
     """The filter run itself: score, decide, edit, map; print the summary and JSON."""
     say = (lambda m: None) if quiet else (lambda m: click.echo(f"xdg-filter: {m}", err=True))
     report = run(options, make, progress=say)
+    pause_point("before-summary")
     if not quiet:
         click.echo(report.summary(), err=True)
     else:
@@ -356,6 +395,7 @@ def undo_handler(database: Path, kw: dict, *, quiet: bool, as_json: bool) -> Non
     result = undo(
         database, force=kw["force"], dry_run=kw["dry_run"], lock_timeout=kw["lock_timeout"]
     )
+    pause_point("before-summary")
     payload = {
         "database": str(database),
         "undone_run": result.run_id,

@@ -14,7 +14,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 from xdg_filter.colmap.database import ColmapDatabase
-from xdg_filter.colmap.edit import EditInterrupted, EditResult, interrupted_edit, undo_latest
+from xdg_filter.colmap.edit import (
+    EditInterrupted,
+    EditResult,
+    commit_mark,
+    committed_here,
+    interrupted_edit,
+    undo_latest,
+)
 from xdg_filter.colmap.mapping import copy_database
 from xdg_filter.defaults import DEFAULT_LOCK_TIMEOUT
 from xdg_filter.errors import Interrupted, ScoresError
@@ -54,6 +61,7 @@ def run(
     timings: dict[str, float] = {}
     clock = time.perf_counter()
     edit = None
+    mark = commit_mark()
     try:
         check_run_outputs(options)
         listed = list_candidates(options)
@@ -91,7 +99,7 @@ def run(
     except EditInterrupted as err:
         raise Interrupted(str(err)) from None
     except KeyboardInterrupt:
-        raise Interrupted(interrupted_message(options, edit)) from None
+        raise Interrupted(interrupted_message(options, edit, mark)) from None
 
     warnings = [*decision.warnings, *output_warnings, *mapped.warnings]
     if listed.note:
@@ -122,7 +130,10 @@ def run(
         mapping_error=mapped.error,
     )
     if options.report is not None:
-        write_html_report(report, options.images, Path(options.report))
+        try:
+            write_html_report(report, options.images, Path(options.report))
+        except KeyboardInterrupt:
+            raise Interrupted(interrupted_message(options, edit, mark)) from None
     return report
 
 
@@ -139,9 +150,11 @@ def write_html_report(report: Report, images: Path | None, folder: Path) -> None
         report.warnings.append(f"the HTML report could not be written to {folder}: {err}")
 
 
-def interrupted_message(options: FilterOptions, edit: EditResult | None) -> str:
+def interrupted_message(options: FilterOptions, edit: EditResult | None, mark: int = 0) -> str:
     if edit is not None:
         return str(interrupted_edit(options.database, edit))
+    if (last := committed_here(mark)) is not None:  # committed, not yet handed back here
+        return last.interrupted()
     if options.dry_run:
         return "interrupted: a dry run, nothing was changed"
     return "interrupted before the edit: the database is unchanged"

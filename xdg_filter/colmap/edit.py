@@ -58,6 +58,47 @@ class UndoResult:
     note: str = ""
 
 
+@dataclass(frozen=True)
+class Committed:
+    """One change this process committed to a database (``kind``: "edit" or "undo")."""
+
+    kind: str
+    database: Path
+    run_id: int
+    pairs: int
+
+    def interrupted(self) -> str:
+        """What a Ctrl-C after this commit must say (it is in the database)."""
+        if self.kind == "edit":
+            return (
+                f"interrupted after the edit committed: {self.pairs} pair(s) removed as run "
+                f"{self.run_id}; undo with: {undo_command(self.database)}"
+            )
+        return (
+            f"interrupted after the undo committed: {self.pairs} pair(s) of run "
+            f"{self.run_id} restored (do not undo again unless you mean the run before it)"
+        )
+
+
+# Every commit of this process, so that a Ctrl-C that lands after one (closing the database,
+# writing the report, printing the summary) reports it instead of "unchanged".
+_COMMITTED: list[Committed] = []
+
+
+def commit_mark() -> int:
+    """A mark to pass to :func:`committed_here`: only commits after it count."""
+    return len(_COMMITTED)
+
+
+def committed_here(since: int = 0) -> Committed | None:
+    """The last change this process committed since ``since`` (a :func:`commit_mark`)."""
+    return _COMMITTED[-1] if len(_COMMITTED) > since else None
+
+
+def _record(kind: str, database: Path, run_id: int, pairs: int) -> None:
+    _COMMITTED.append(Committed(kind, Path(database), run_id, pairs))
+
+
 class EditInterrupted(Interrupted):
     """Ctrl-C during the edit or undo, after finding out exactly what had committed."""
 
@@ -119,6 +160,7 @@ def apply_edit(
             edit_rows(conn, mode, tables, db.columns["two_view_geometries"])
             fault_point("mid-edit")
             conn.execute("COMMIT")
+            _record("edit", db.path, run_id, len(removed))
             fault_point("after-edit")
             log.set_state(run_id, "applied")
         except BaseException as err:
@@ -135,6 +177,10 @@ def apply_edit(
             else:
                 state = log.settle(run_id)
             result = EditResult(run_id, log.path, len(removed), seconds_undo_log)
+            if state == "applied" and not (
+                _COMMITTED and _COMMITTED[-1].kind == "edit" and _COMMITTED[-1].run_id == run_id
+            ):
+                _record("edit", db.path, run_id, len(removed))
             if isinstance(err, KeyboardInterrupt):
                 raise interrupted_edit(db.path, result if state == "applied" else None) from None
             if state == "applied":
@@ -226,13 +272,19 @@ def undo_latest(db: ColmapDatabase, *, force: bool = False) -> UndoResult:
             note = f"run(s) {ids} of another live process are pending and were left alone"
         else:
             note = ""
+        result = None
         try:
             with write_transaction(db):
                 result = check_undo(db, log, force, dry_run=False)
                 if not result.note:
                     restore_rows(db.connection, log, result.run_id)
                 log.set_state(result.run_id, "undone")
+            _record("undo", db.path, result.run_id, result.pairs)
         except KeyboardInterrupt:
+            # At the COMMIT itself the transaction may have gone through: the log says.
+            if result is not None and log.state(result.run_id) == "undone":
+                _record("undo", db.path, result.run_id, result.pairs)
+                raise EditInterrupted(_COMMITTED[-1].interrupted()) from None
             raise EditInterrupted(
                 "interrupted: the undo had not committed; the database is unchanged"
             ) from None
@@ -310,6 +362,7 @@ class write_transaction:  # noqa: N801 - used like a function: `with write_trans
 
 
 __all__ = [
+    "Committed",
     "EDITED_TABLES",
     "UNDO_SUFFIX",
     "EditInterrupted",
@@ -317,6 +370,8 @@ __all__ = [
     "RemoveMode",
     "UndoResult",
     "apply_edit",
+    "commit_mark",
+    "committed_here",
     "lock_path",
     "neutralise_pairs",
     "undo_command",
