@@ -174,6 +174,61 @@ def test_undo_refuses_pairs_changed_after_the_run_unless_forced(synthetic):
     assert all(i in tvg_rows(synthetic) for i in ids)
 
 
+@pytest.mark.parametrize(
+    "change", ["F = zeroblob(72)", "qvec = zeroblob(32)", "cols = 7", "config = 3"]
+)
+def test_undo_refuses_a_tombstone_given_a_geometry_since(synthetic, change):
+    """Any column the tombstone set, not only the inliers, written since is a change that the
+    undo would overwrite: refused without --force."""
+    pair_id = min(injected_ids(synthetic))
+    edit(synthetic)
+    conn = sqlite3.connect(synthetic.database)
+    conn.execute(f"UPDATE two_view_geometries SET {change} WHERE pair_id = ?", (pair_id,))
+    conn.commit()
+    conn.close()
+    changed = row_hashes(synthetic.database)
+    with (
+        ColmapDatabase.open(synthetic.database, writable=True) as db,
+        pytest.raises(UndoError, match="1 pair\\(s\\) of run 1 changed after that run"),
+    ):
+        undo_latest(db)
+    assert row_hashes(synthetic.database) == changed
+
+
+@pytest.mark.parametrize(
+    "column", ["extra INTEGER NOT NULL DEFAULT 5", '"order" INTEGER', '"my ""col""" TEXT']
+)
+def test_a_column_colmap_does_not_have_is_kept_by_the_edit_and_restored_by_undo(synthetic, column):
+    """A column someone added to two_view_geometries: the tombstone leaves it (it may not even
+    take NULL), names that need quoting work, and undo restores every row byte for byte."""
+    conn = sqlite3.connect(synthetic.database)
+    conn.execute(f"ALTER TABLE two_view_geometries ADD COLUMN {column}")
+    conn.commit()
+    conn.close()
+    before = row_hashes(synthetic.database)
+    assert edit(synthetic).pairs == 4
+    with ColmapDatabase.open(synthetic.database, writable=True) as db:
+        undo_latest(db)
+    assert row_hashes(synthetic.database) == before
+
+
+def test_a_constraint_colmap_does_not_have_is_a_clean_refusal(synthetic, scores_file):
+    """A CHECK on the geometry that a tombstone breaks: exit 5 (content it will not edit),
+    not a traceback, and nothing edited."""
+    conn = sqlite3.connect(synthetic.database)
+    conn.execute(
+        "ALTER TABLE two_view_geometries ADD COLUMN guard INTEGER CHECK (guard IS NULL OR rows > 0)"
+    )
+    conn.execute("UPDATE two_view_geometries SET guard = 1")
+    conn.commit()
+    conn.close()
+    before = row_hashes(synthetic.database)
+    result = xdg_process(synthetic.database, "--scores", scores_file)
+    assert result.returncode == ExitCode.NOT_COLMAP, result.stderr
+    assert "refused the edit" in result.stderr and "Traceback" not in result.stderr
+    assert row_hashes(synthetic.database) == before
+
+
 def test_undo_refuses_a_different_database_at_the_same_path(synthetic, tmp_path):
     edit(synthetic)
     conn = sqlite3.connect(synthetic.database)

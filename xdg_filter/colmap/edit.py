@@ -28,13 +28,16 @@ from xdg_filter.colmap.database import CONFIG_DEGENERATE, CandidatePair, ColmapD
 from xdg_filter.colmap.sqlite_files import classify_sqlite_error
 from xdg_filter.colmap.undo_log import (
     EDITED_TABLES,
+    GEOMETRY_COLUMNS,
     UNDO_SUFFIX,
     RemoveMode,
     UndoLog,
+    column_list,
     lock_path,
+    quoted,
     undo_log_path,
 )
-from xdg_filter.errors import DatabaseChanged, Interrupted, UndoError
+from xdg_filter.errors import DatabaseChanged, Interrupted, NotColmap, UndoError
 from xdg_filter.faults import fault_point, pause_point
 
 
@@ -192,6 +195,14 @@ def apply_edit(
         raise interrupted_edit(db.path, None) from None
     except sqlite3.OperationalError as err:
         raise classify_sqlite_error(err, db.path) from err
+    except sqlite3.IntegrityError as err:
+        # A constraint or trigger of a schema that is not COLMAP's refused the edit, which
+        # rolled back (nothing edited).
+        raise NotColmap(
+            f"{db.path}: the database refused the edit ({err}): its two_view_geometries or "
+            "matches table carries a constraint or trigger COLMAP's schema does not have. "
+            "Nothing was edited"
+        ) from None
     finally:
         if run_id is not None:
             log.locks.release(run_id)
@@ -240,9 +251,11 @@ def edit_rows(
     if mode is RemoveMode.TOMBSTONE:
         # Exactly what COLMAP writes for a pair that failed verification: no inliers, no
         # geometry. Neither mapper uses it, and a matcher re-run skips it (notes §1.5).
-        cleared = [c for c in tvg_columns if c not in ("pair_id", "rows", "cols", "config")]
+        # Only COLMAP's own geometry columns are cleared: a column someone added stays as
+        # it is (it may not even take NULL); the undo log holds every column all the same.
+        cleared = [c for c in tvg_columns if c in GEOMETRY_COLUMNS]
         sets = ", ".join(["rows = 0", "cols = 2", f"config = {CONFIG_DEGENERATE}"])
-        sets += "".join(f", {c} = NULL" for c in cleared)
+        sets += "".join(f", {quoted(c)} = NULL" for c in cleared)
         conn.execute(f"UPDATE main.two_view_geometries SET {sets} WHERE {selected}")
     else:
         for table in tables:
@@ -332,7 +345,7 @@ def restore_rows(conn: sqlite3.Connection, log: UndoLog, run_id: int) -> None:
     ).fetchone()
     tables, columns = json.loads(run[0]), json.loads(run[1])
     for table in tables:
-        names = ", ".join(columns[table])
+        names = column_list(columns[table])
         conn.execute(
             f"DELETE FROM main.{table} WHERE pair_id IN "
             "(SELECT pair_id FROM undo.run_pairs WHERE run_id = ?)",

@@ -49,6 +49,20 @@ class RemoveMode(str, Enum):
     DELETE = "delete"  # delete the two_view_geometries row (as the Doppelgangers tools do)
 
 
+# What COLMAP stores of a verified geometry besides its counts and config: a tombstone clears
+# these (and leaves any column someone added as it was).
+GEOMETRY_COLUMNS = ("data", "F", "E", "H", "qvec", "tvec")
+
+
+def quoted(name: str) -> str:
+    """An SQL identifier, quoted: a column of the user's schema may be named ``order``."""
+    return '"' + name.replace('"', '""') + '"'
+
+
+def column_list(names: Sequence[str]) -> str:
+    return ", ".join(map(quoted, names))
+
+
 def undo_log_path(database: Path) -> Path:
     """Beside the file itself: a database reached through a symlink keeps one undo log (and
     one lock) whichever name reaches it."""
@@ -205,12 +219,12 @@ class UndoLog:
             if not have:
                 # Untyped columns (no affinity) store each value exactly as it was read.
                 self.conn.execute(
-                    f"CREATE TABLE undo.{saved} (run_id INTEGER NOT NULL, {', '.join(wanted)})"
+                    f"CREATE TABLE undo.{saved} (run_id INTEGER NOT NULL, {column_list(wanted)})"
                 )
                 self.conn.execute(f"CREATE INDEX undo.{saved}_run ON {saved} (run_id, pair_id)")
             for column in wanted:
                 if column not in have and have:
-                    self.conn.execute(f"ALTER TABLE undo.{saved} ADD COLUMN {column}")
+                    self.conn.execute(f"ALTER TABLE undo.{saved} ADD COLUMN {quoted(column)}")
 
     # -- step 1 of an edit ---------------------------------------------------------------
 
@@ -272,8 +286,8 @@ class UndoLog:
             )
             for table, names in columns.items():
                 self.conn.execute(
-                    f"INSERT INTO undo.saved_{table} (run_id, {', '.join(names)}) "
-                    f"SELECT ?, {', '.join(names)} FROM main.{table} "
+                    f"INSERT INTO undo.saved_{table} (run_id, {column_list(names)}) "
+                    f"SELECT ?, {column_list(names)} FROM main.{table} "
                     "WHERE pair_id IN (SELECT pair_id FROM temp.edit_pairs)",
                     (run_id,),
                 )
@@ -315,7 +329,7 @@ class UndoLog:
     def rows_changed_since_saved(self, run_id: int, table: str) -> int:
         """How many of the run's pairs differ (in any column) from their saved copy."""
         columns = self.db.columns[table]
-        differs = " OR ".join(f"t.{c} IS NOT s.{c}" for c in columns)
+        differs = " OR ".join(f"t.{quoted(c)} IS NOT s.{quoted(c)}" for c in columns)
         (count,) = self.conn.execute(
             f"SELECT count(*) FROM undo.saved_{table} AS s LEFT JOIN main.{table} AS t "
             f"ON t.pair_id = s.pair_id WHERE s.run_id = ? AND (t.pair_id IS NULL OR {differs})",
@@ -332,9 +346,13 @@ class UndoLog:
     ) -> list[tuple[str, str]]:
         """The run's pairs whose rows are no longer what the run left behind."""
         if mode is RemoveMode.TOMBSTONE:
+            # Every column the tombstone set: a geometry written back since (F, qvec, ...),
+            # not only new inliers, is a change the undo would overwrite.
+            cleared = [c for c in self.db.columns["two_view_geometries"] if c in GEOMETRY_COLUMNS]
             condition = (
-                "t.pair_id IS NULL OR t.rows != 0 OR t.data IS NOT NULL "
-                f"OR t.config != {CONFIG_DEGENERATE}"
+                "t.pair_id IS NULL OR t.rows IS NOT 0 OR t.cols IS NOT 2 "
+                f"OR t.config IS NOT {CONFIG_DEGENERATE}"
+                + "".join(f" OR t.{quoted(c)} IS NOT NULL" for c in cleared)
             )
             query = (
                 "SELECT p.image1, p.image2 FROM undo.run_pairs AS p LEFT JOIN "
