@@ -155,6 +155,22 @@ def test_undo_without_log_is_refused(synthetic):
     assert "no undo log" in result.stderr
 
 
+def test_undo_with_a_log_of_no_runs_says_so(synthetic, scores_file):
+    """A log whose only run was dropped (interrupted before the edit) records no run: not
+    "every run is undone"."""
+    killed = xdg_process(
+        synthetic.database,
+        "--scores",
+        scores_file,
+        "-q",
+        env={"XDG_FILTER_FAULT": "after-undo-log"},
+    )
+    assert killed.returncode == -9
+    assert xdg(synthetic.database, "--undo", "--dry-run").exit_code == ExitCode.UNDO
+    result = xdg(synthetic.database, "--undo")  # settles (drops) the run, then finds none
+    assert result.exit_code == ExitCode.UNDO and "records no run" in result.stderr
+
+
 def test_undo_refuses_pairs_changed_after_the_run_unless_forced(synthetic):
     ids = injected_ids(synthetic)
     before = row_hashes(synthetic.database)
@@ -294,6 +310,12 @@ def test_a_kill_after_commit_keeps_the_whole_edit_and_it_can_be_undone(synthetic
     assert killed.returncode == -9
     rows = tvg_rows(synthetic)
     assert all(rows[i] == 0 for i in ids)  # all removed pairs, not some
+    # The run is still pending (its owner died before marking it): the dry run says what the
+    # real undo will do, and writes nothing.
+    log_bytes = undo_log_path(synthetic.database).read_bytes()
+    code, out = xdg_json(synthetic.database, "--undo", "--dry-run")
+    assert code == 0 and out["pairs_to_restore"] == 4 and out["undone_run"] == 1
+    assert undo_log_path(synthetic.database).read_bytes() == log_bytes
     code, out = xdg_json(synthetic.database, "--undo")
     assert code == 0 and out["pairs_restored"] == 4
     assert row_hashes(synthetic.database) == before

@@ -318,12 +318,27 @@ def undo_latest(db: ColmapDatabase, *, force: bool = False) -> UndoResult:
 
 def check_undo(db: ColmapDatabase, log: UndoLog, force: bool, *, dry_run: bool) -> UndoResult:
     """Choose the run to undo and check that it may be restored into this database."""
-    run = log.latest_applied()
+    run, settled = log.latest_applied(), ""
+    if dry_run:
+        # A run whose owner died right after its edit committed is still pending: the real
+        # undo settles it as applied first (and restores it), so the dry run must say so.
+        committed = log.pending_that_committed()
+        if committed and (run is None or max(committed) > run["run_id"]):
+            run = log.run_row(max(committed))
+            settled = (
+                f"run {run['run_id']} was interrupted after its edit committed (its process "
+                "is gone); --undo marks it applied and restores it"
+            )
     if run is None:
-        raise UndoError(f"{db.path}: nothing to undo (every run in {log.path} is undone)")
+        if log.count_runs() == 0:
+            raise UndoError(f"{db.path}: nothing to undo ({log.path} records no run)")
+        raise UndoError(
+            f"{db.path}: nothing to undo (no run in {log.path} has an edit left to undo: "
+            "each is undone, or was interrupted before its edit)"
+        )
     run_id, mode, tables = run["run_id"], run["remove_mode"], json.loads(run["tables"])
     log.check_same_database(run_id)
-    runs_left = log.count_applied() - (0 if dry_run else 1)
+    runs_left = log.count_applied() - (0 if dry_run else 1) + (1 if settled else 0)
     if log.is_restored(run_id, tables):
         # An undo interrupted between its commit and marking the run undone.
         note = f"run {run_id} was already restored (an interrupted undo); marked undone"
@@ -336,7 +351,7 @@ def check_undo(db: ColmapDatabase, log: UndoLog, force: bool, *, dry_run: bool) 
             f"(re-matched or edited since?): {shown}{' ...' if len(drifted) > 10 else ''}. "
             "Nothing was restored; --force restores them anyway, overwriting those changes"
         )
-    return UndoResult(run_id, log.path, run["pairs"], mode, runs_left, dry_run)
+    return UndoResult(run_id, log.path, run["pairs"], mode, runs_left, dry_run, settled)
 
 
 def restore_rows(conn: sqlite3.Connection, log: UndoLog, run_id: int) -> None:

@@ -441,6 +441,41 @@ class UndoLog:
         finally:
             self.conn.row_factory = None
 
+    def run_row(self, run_id: int) -> sqlite3.Row | None:
+        self.conn.row_factory = sqlite3.Row
+        try:
+            return self.conn.execute(
+                "SELECT * FROM undo.runs WHERE run_id = ?", (run_id,)
+            ).fetchone()
+        finally:
+            self.conn.row_factory = None
+
+    def count_runs(self) -> int:
+        (count,) = self.conn.execute("SELECT count(*) FROM undo.runs").fetchone()
+        return count
+
+    def pending_that_committed(self) -> list[int]:
+        """The pending runs whose owner is dead and whose edit the database shows committed:
+        what :meth:`resolve_pending` would mark applied, found without writing anything
+        (``--undo --dry-run``)."""
+        found = []
+        pending = [
+            r[0] for r in self.conn.execute("SELECT run_id FROM undo.runs WHERE state = 'pending'")
+        ]
+        for run_id in pending:
+            if not self.locks.try_acquire(run_id):
+                continue  # its owner is alive: it settles the run itself
+            try:
+                row = self.run_row(run_id)
+                mode, tables = RemoveMode(row["remove_mode"]), json.loads(row["tables"])
+                if not self.is_restored(run_id, tables) and not self.pairs_not_in_edited_state(
+                    run_id, mode, tables
+                ):
+                    found.append(run_id)
+            finally:
+                self.locks.release(run_id)
+        return found
+
     def count_applied(self) -> int:
         (count,) = self.conn.execute(
             "SELECT count(*) FROM undo.runs WHERE state = 'applied'"
