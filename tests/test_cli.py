@@ -107,6 +107,38 @@ def test_scores_out_round_trips_through_scores(synthetic, scores_file, tmp_path)
     assert code == 0 and second["removed"] == first["removed"]
 
 
+@pytest.mark.parametrize(
+    "name", ["#A0.png", "A\u2028x.png", "A\x0bx.png", "A\x1cx.png", "A\x85x.png", " A.png"]
+)
+def test_scores_out_round_trips_image_names_that_look_like_comments_or_line_breaks(
+    synthetic, scores_file, tmp_path, name
+):
+    """COLMAP allows any character in an image name but NUL; only tab, newline and carriage
+    return cannot be written to TSV. Everything else written by --scores-out reads back."""
+    conn = sqlite3.connect(synthetic.database)
+    (old,) = conn.execute("SELECT name FROM images WHERE image_id = 1").fetchone()
+    conn.execute("UPDATE images SET name = ? WHERE image_id = 1", (name,))
+    conn.commit()
+    conn.close()
+    exported = tmp_path / "exported.tsv"
+    code, first = xdg_json(
+        synthetic.database, "--scorer", "geometric", "--dry-run", "--scores-out", exported
+    )
+    assert code == 0
+    assert name in exported.read_text(encoding="utf-8")
+    code, second = xdg_json(synthetic.database, "--scores", exported, "--dry-run")
+    assert code == 0, second
+    assert second["removed"] == first["removed"] and second["pairs"] == first["pairs"]
+
+
+def test_a_header_naming_a_column_twice_is_an_error(synthetic, tmp_path):
+    ambiguous = tmp_path / "ambiguous.tsv"
+    ambiguous.write_text("image1\timage2\tp_match\tp_match\n")
+    result = xdg(synthetic.database, "--scores", ambiguous, "--dry-run")
+    assert result.exit_code == ExitCode.SCORES
+    assert "header names column(s) p_match more than once" in result.stderr
+
+
 def test_pairs_out_writes_kept_and_removed_lists(synthetic, scores_file, tmp_path):
     prefix = tmp_path / "pairs"
     assert (

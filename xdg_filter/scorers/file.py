@@ -6,7 +6,8 @@ The exchange format, one scored pair a line, keyed by image *names* (never by ro
 
 The header line is written and, when present, read by column name; ``inliers`` and ``pair_id``
 are optional on input (when ``pair_id`` is given it must agree with the database, which catches
-a file written for another database). Lines starting with ``#`` are comments.
+a file written for another database). Lines starting with ``#`` before the header are comments
+(after it, a line is a pair even when an image name starts with ``#``).
 """
 
 from __future__ import annotations
@@ -49,8 +50,10 @@ def format_scores(
 
 def check_tsv_safe(*names: str) -> None:
     for name in names:
-        if "\t" in name or "\n" in name:
-            raise ScoresError(f"image name {name!r} contains a tab or newline; cannot write TSV")
+        if "\t" in name or "\n" in name or "\r" in name:
+            raise ScoresError(
+                f"image name {name!r} contains a tab, newline or carriage return; cannot write TSV"
+            )
 
 
 def read_score_text(path: Path) -> str:
@@ -91,12 +94,24 @@ def read_score_lines(path: Path, text: str | None = None) -> list[ScoreLine]:
         text = read_score_text(path)
     columns: dict[str, int] | None = None
     lines = []
-    for number, raw in enumerate(text.splitlines(), start=1):
-        if not raw.strip() or raw.startswith("#"):
+    # Lines end at a newline only (a CRLF's CR is dropped; a file of bare CRs is split on
+    # them): str.splitlines would also split inside an image name holding \x0b, \x1c or
+    # U+2028, which COLMAP allows.
+    rows = text.split("\n") if "\n" in text or "\r" not in text else text.split("\r")
+    for number, raw in enumerate(rows, start=1):
+        raw = raw.removesuffix("\r")
+        # Comments come before the header (as --scores-out writes them); after it, a line is
+        # a pair even when its first image name starts with '#'.
+        if not raw.strip() or (raw.startswith("#") and columns is None):
             continue
-        fields = raw.rstrip("\r").split("\t")
+        fields = raw.split("\t")
         where = f"{path}:{number}"
         if columns is None and "p_match" in fields:
+            repeated = sorted({name for name in fields if fields.count(name) > 1 and name})
+            if repeated:
+                raise ScoresError(
+                    f"{where}: header names column(s) {', '.join(repeated)} more than once"
+                )
             columns = {name: k for k, name in enumerate(fields)}
             missing = {"image1", "image2", "p_match"} - set(columns)
             if missing:
