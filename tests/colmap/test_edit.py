@@ -330,6 +330,40 @@ def test_a_corrupt_undo_log_stops_the_run_before_any_edit(synthetic, scores_file
     assert row_hashes(synthetic.database) == before
 
 
+@pytest.mark.parametrize(
+    "damage",
+    [
+        "UPDATE runs SET columns = 'not json'",
+        "UPDATE runs SET tables = '[\"bogus\"]'",
+        "UPDATE runs SET tables = 'null'",
+        "UPDATE runs SET remove_mode = 'weird'",
+        "DELETE FROM run_pairs",
+        "INSERT INTO runs SELECT run_id + 1, created, state, remove_mode, tables, columns, "
+        "pairs, info, owner FROM runs",
+    ],
+)
+def test_a_damaged_undo_log_is_a_clean_refusal_for_undo_and_the_next_run(
+    synthetic, scores_file, damage
+):
+    """A log edited by hand or damaged: --undo (and --undo --dry-run) and the next filter run
+    refuse with exit 10 and a message naming the log, never a traceback; nothing changes."""
+    assert xdg(synthetic.database, "--scores", scores_file, "-q").exit_code == 0
+    conn = sqlite3.connect(undo_log_path(synthetic.database))
+    conn.execute(damage)
+    conn.commit()
+    conn.close()
+    before = row_hashes(synthetic.database)
+    for args in (("--undo", "--dry-run"), ("--undo",)):
+        result = xdg_process(synthetic.database, *args)
+        assert result.returncode == ExitCode.UNDO, result.stderr
+        assert "undo log" in result.stderr and "Traceback" not in result.stderr
+        assert row_hashes(synthetic.database) == before
+    # The next run either refuses the log in the same words or records a run of its own.
+    result = xdg_process(synthetic.database, "--scores", scores_file, "-t", "0.99")
+    assert "Traceback" not in result.stderr, result.stderr
+    assert result.returncode in (0, ExitCode.UNDO), result.stderr
+
+
 def test_a_read_only_undo_log_stops_the_run_before_any_edit(synthetic, scores_file):
     assert xdg(synthetic.database, "--scores", scores_file, "-t", "0.05").exit_code == 0
     edit(synthetic)

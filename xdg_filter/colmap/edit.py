@@ -17,7 +17,6 @@ exactly what was committed.
 
 from __future__ import annotations
 
-import json
 import sqlite3
 import time
 from collections.abc import Sequence
@@ -312,6 +311,11 @@ def undo_latest(db: ColmapDatabase, *, force: bool = False) -> UndoResult:
         )
     except sqlite3.OperationalError as err:
         raise classify_sqlite_error(err, db.path) from err
+    except sqlite3.IntegrityError as err:  # the restore rolled back: nothing was written
+        raise UndoError(
+            f"{db.path}: the undo log {log_path} does not fit the database ({err}); nothing "
+            "was restored. Inspect the log: it may be damaged or edited by hand"
+        ) from None
     finally:
         log.detach()
 
@@ -336,14 +340,17 @@ def check_undo(db: ColmapDatabase, log: UndoLog, force: bool, *, dry_run: bool) 
             f"{db.path}: nothing to undo (no run in {log.path} has an edit left to undo: "
             "each is undone, or was interrupted before its edit)"
         )
-    run_id, mode, tables = run["run_id"], run["remove_mode"], json.loads(run["tables"])
+    run_id = run["run_id"]
+    remove_mode, tables, _ = log.run_fields(run_id)
+    mode = remove_mode.value
+    log.check_complete(run_id)
     log.check_same_database(run_id)
     runs_left = log.count_applied() - (0 if dry_run else 1) + (1 if settled else 0)
     if log.is_restored(run_id, tables):
         # An undo interrupted between its commit and marking the run undone.
         note = f"run {run_id} was already restored (an interrupted undo); marked undone"
         return UndoResult(run_id, log.path, run["pairs"], mode, runs_left, dry_run, note)
-    drifted = log.pairs_not_in_edited_state(run_id, RemoveMode(mode), tables)
+    drifted = log.pairs_not_in_edited_state(run_id, remove_mode, tables)
     if drifted and not force:
         shown = ", ".join(f"{a} {b}" for a, b in drifted[:10])
         raise UndoError(
@@ -355,10 +362,7 @@ def check_undo(db: ColmapDatabase, log: UndoLog, force: bool, *, dry_run: bool) 
 
 
 def restore_rows(conn: sqlite3.Connection, log: UndoLog, run_id: int) -> None:
-    run = conn.execute(
-        "SELECT tables, columns FROM undo.runs WHERE run_id = ?", (run_id,)
-    ).fetchone()
-    tables, columns = json.loads(run[0]), json.loads(run[1])
+    _, tables, columns = log.run_fields(run_id)
     for table in tables:
         names = column_list(columns[table])
         conn.execute(

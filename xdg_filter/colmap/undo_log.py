@@ -160,7 +160,7 @@ class UndoLog:
                 log.conn.execute("PRAGMA undo.synchronous=FULL")
                 log.create_tables()
             log.conn.execute("SELECT count(*) FROM undo.sqlite_master").fetchone()
-        except sqlite3.DatabaseError as err:
+        except (sqlite3.DatabaseError, UnicodeDecodeError) as err:  # a name not UTF-8: damage
             log.detach()
             if "full" in str(err) or "disk I/O" in str(err):
                 raise DiskFull(
@@ -292,11 +292,17 @@ class UndoLog:
                     (run_id,),
                 )
             self.conn.execute("COMMIT")
-        except BaseException:
+        except BaseException as err:
             if self.conn.in_transaction:
                 self.conn.execute("ROLLBACK")
             if run_id is not None:
                 self.locks.release(run_id)
+            if isinstance(err, sqlite3.IntegrityError):
+                raise UndoError(
+                    f"{self.path}: the undo log is damaged ({err}: its run counter and its runs "
+                    "disagree); nothing was edited. Inspect it, or move it aside to start a new "
+                    "log (the runs it records can then no longer be undone)"
+                ) from None
             raise
         return run_id
 
@@ -450,6 +456,57 @@ class UndoLog:
         finally:
             self.conn.row_factory = None
 
+    def run_fields(self, run_id: int) -> tuple[RemoveMode, list[str], dict[str, list[str]]]:
+        """(remove mode, tables, columns per table) of a run, checked: a log damaged or edited
+        by hand is an :class:`UndoError` naming the run, never a traceback."""
+        row = self.conn.execute(
+            "SELECT remove_mode, tables, columns FROM undo.runs WHERE run_id = ?", (run_id,)
+        ).fetchone()
+        try:
+            if row is None:
+                raise ValueError("no such run")
+            mode = RemoveMode(row[0])
+            tables, columns = json.loads(row[1]), json.loads(row[2])
+            if not (
+                isinstance(tables, list)
+                and tables
+                and set(tables) <= set(EDITED_TABLES)
+                and isinstance(columns, dict)
+                and all(
+                    isinstance(columns.get(t), list)
+                    and columns[t]
+                    and all(isinstance(c, str) for c in columns[t])
+                    for t in tables
+                )
+            ):
+                raise ValueError("its tables or columns are not what xdg-filter records")
+        except (ValueError, TypeError) as err:  # json.JSONDecodeError is a ValueError
+            raise UndoError(
+                f"{self.path}: run {run_id} of the undo log is damaged ({err}); nothing was "
+                "restored. Inspect it, or move it aside to start a new log (the runs it "
+                "records can then no longer be undone)"
+            ) from None
+        return mode, tables, columns
+
+    def check_complete(self, run_id: int) -> None:
+        """The run records every pair it removed, and a saved row for each: a log truncated
+        or edited by hand is refused before anything is restored."""
+        (declared,) = self.conn.execute(
+            "SELECT pairs FROM undo.runs WHERE run_id = ?", (run_id,)
+        ).fetchone()
+        (listed,) = self.conn.execute(
+            "SELECT count(*) FROM undo.run_pairs WHERE run_id = ?", (run_id,)
+        ).fetchone()
+        (saved,) = self.conn.execute(
+            "SELECT count(*) FROM undo.saved_two_view_geometries WHERE run_id = ?", (run_id,)
+        ).fetchone()
+        if not (declared == listed == saved):
+            raise UndoError(
+                f"{self.path}: run {run_id} of the undo log is incomplete (it removed "
+                f"{declared} pair(s); {listed} are listed and {saved} saved); nothing was "
+                "restored. Inspect the log: it may be damaged or edited by hand"
+            )
+
     def count_runs(self) -> int:
         (count,) = self.conn.execute("SELECT count(*) FROM undo.runs").fetchone()
         return count
@@ -466,8 +523,7 @@ class UndoLog:
             if not self.locks.try_acquire(run_id):
                 continue  # its owner is alive: it settles the run itself
             try:
-                row = self.run_row(run_id)
-                mode, tables = RemoveMode(row["remove_mode"]), json.loads(row["tables"])
+                mode, tables, _ = self.run_fields(run_id)
                 if not self.is_restored(run_id, tables) and not self.pairs_not_in_edited_state(
                     run_id, mode, tables
                 ):
@@ -512,17 +568,14 @@ class UndoLog:
     def settle(self, run_id: int) -> str:
         """Look at the database to see whether the run's edit committed: mark it ``applied``,
         or drop it when the database is as before. The caller holds the run's lock."""
-        row = self.conn.execute(
-            "SELECT state, remove_mode, tables FROM undo.runs WHERE run_id = ?", (run_id,)
-        ).fetchone()
-        if row is None or row[0] != "pending":
-            return "gone" if row is None else row[0]
-        _, mode, tables = row
-        tables = json.loads(tables)
+        state = self.state(run_id)
+        if state != "pending":
+            return "gone" if state is None else state
+        mode, tables, _ = self.run_fields(run_id)
         if self.is_restored(run_id, tables):
             self.drop_run(run_id)
             return "dropped"
-        if not self.pairs_not_in_edited_state(run_id, RemoveMode(mode), tables):
+        if not self.pairs_not_in_edited_state(run_id, mode, tables):
             self.set_state(run_id, "applied")
             return "applied"
         raise UndoError(
