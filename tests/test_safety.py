@@ -284,6 +284,29 @@ def test_no_output_replaces_an_sqlite_file_under_another_name(synthetic, scores_
     assert xdg(synthetic.database, "--undo", "-q").exit_code == 0
 
 
+def test_file_names_near_the_file_system_limit(synthetic, scores_file, tmp_path):
+    """A database whose name leaves no room for its undo log's is refused before it is
+    opened (no -wal/-shm left behind); an output name just under the limit is written (its
+    temporary name is shortened), one over it is refused before scoring."""
+    folder = tmp_path / "long"
+    folder.mkdir()
+    database = folder / ("d" * 240 + ".db")
+    shutil.copy(synthetic.database, database)
+    result = xdg(database, "--scores", scores_file)
+    assert result.exit_code == ExitCode.DATABASE_READ_ONLY, result.stderr
+    assert "too long for the undo log" in result.stderr
+    assert sorted(p.name for p in folder.iterdir()) == [database.name]
+    assert xdg(database, "--scores", scores_file, "--dry-run", "-q").exit_code == 0
+
+    near = tmp_path / ("s" * 250 + ".tsv")
+    result = xdg(synthetic.database, "--scores", scores_file, "--dry-run", "--scores-out", near)
+    assert result.exit_code == 0, result.stderr
+    assert near.read_text().startswith("image1\timage2")
+    over = tmp_path / ("s" * 256)
+    result = xdg(synthetic.database, "--scores", scores_file, "--dry-run", "--scores-out", over)
+    assert result.exit_code == ExitCode.USAGE and "too long" in result.stderr.lower()
+
+
 # -- undo knows its database -----------------------------------------------------------------
 
 

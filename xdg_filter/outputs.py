@@ -139,6 +139,8 @@ def check_file_target(out: Output, real: str, where: str) -> None:
     parent = os.path.dirname(real)
     if not os.path.isdir(parent):
         raise UsageError(f"{where}: the folder {parent} does not exist")
+    if (problem := name_too_long(real)) is not None:
+        raise UsageError(f"{where}: {problem}")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise UsageError(f"{where}: the folder {parent} is read-only")
 
@@ -178,6 +180,19 @@ def check_own_sqlite(real: str, where: str) -> None:
         )
 
 
+def name_too_long(path: str, extra: str = "") -> str | None:
+    """Why the file system cannot hold the name of ``path`` (+ ``extra``, a suffix added to
+    it), or None."""
+    name = os.path.basename(path) + extra
+    try:
+        limit = os.pathconf(os.path.dirname(path) or ".", "PC_NAME_MAX")
+    except (OSError, ValueError):
+        limit = 255
+    if len(os.fsencode(name)) > limit:
+        return f"the file name is too long ({len(os.fsencode(name))} bytes; the limit is {limit})"
+    return None
+
+
 def check_folder_target(real: str, where: str) -> None:
     problem = folder_target_problem(real)
     if problem:
@@ -192,8 +207,10 @@ def write_atomic(path: Path, data: bytes | str, *, option: str) -> None:
     payload = data.encode("utf-8") if isinstance(data, str) else data
     fd, temporary = None, None
     try:
+        # The name's first characters only: a target name near the file system's limit
+        # (255 bytes) must not make its temporary name too long.
         fd, temporary = tempfile.mkstemp(
-            prefix=f".{real.name}.", suffix=".partial", dir=real.parent
+            prefix=f".{real.name[:64]}.", suffix=".partial", dir=real.parent
         )
         with os.fdopen(fd, "wb") as handle:
             fd = None

@@ -76,6 +76,19 @@ def is_read_only(path: Path) -> bool:
 def check_can_write(path: Path) -> None:
     # SQLite in WAL mode also creates database.db-wal / -shm beside the file, and the undo log
     # goes there too, so the folder must be writable as well as the file.
+    real = os.path.realpath(path)
+    longest = ".xdg-undo.sqlite-journal"  # the longest name written beside the database
+    name = os.fsencode(os.path.basename(real) + longest)
+    try:
+        limit = os.pathconf(os.path.dirname(real) or ".", "PC_NAME_MAX")
+    except (OSError, ValueError):
+        limit = 255
+    if len(name) > limit:
+        raise DatabaseReadOnly(
+            f"{path}: the file name is too long for the undo log beside it ({len(name)} "
+            f"bytes with '{longest}'; the limit is {limit}); rename the database, or use "
+            "--dry-run"
+        )
     if is_read_only(path):
         raise DatabaseReadOnly(
             f"{path}: the file is read-only; make it writable or use --dry-run to score and "
