@@ -171,18 +171,23 @@ def test_undo_with_a_log_of_no_runs_says_so(synthetic, scores_file):
     assert result.exit_code == ExitCode.UNDO and "records no run" in result.stderr
 
 
+def undo_is_refused(database, match: str) -> None:
+    """``undo_latest`` raises an UndoError matching ``match`` and changes no row."""
+    unchanged = row_hashes(database)
+    with (
+        ColmapDatabase.open(database, writable=True) as db,
+        pytest.raises(UndoError, match=match),
+    ):
+        undo_latest(db)
+    assert row_hashes(database) == unchanged
+
+
 def test_undo_refuses_pairs_changed_after_the_run_unless_forced(synthetic):
     ids = injected_ids(synthetic)
     before = row_hashes(synthetic.database)
     edit(synthetic, RemoveMode.DELETE)
     rematch(synthetic)  # brings the deleted pairs back: undo must not overwrite them blindly
-    after_rematch = row_hashes(synthetic.database)
-    with (
-        ColmapDatabase.open(synthetic.database, writable=True) as db,
-        pytest.raises(UndoError, match="changed after that run"),
-    ):
-        undo_latest(db)
-    assert row_hashes(synthetic.database) == after_rematch
+    undo_is_refused(synthetic.database, "changed after that run")
     with ColmapDatabase.open(synthetic.database, writable=True) as db:
         undo_latest(db, force=True)
     restored = row_hashes(synthetic.database)["two_view_geometries"]
@@ -202,13 +207,7 @@ def test_undo_refuses_a_tombstone_given_a_geometry_since(synthetic, change):
     conn.execute(f"UPDATE two_view_geometries SET {change} WHERE pair_id = ?", (pair_id,))
     conn.commit()
     conn.close()
-    changed = row_hashes(synthetic.database)
-    with (
-        ColmapDatabase.open(synthetic.database, writable=True) as db,
-        pytest.raises(UndoError, match="1 pair\\(s\\) of run 1 changed after that run"),
-    ):
-        undo_latest(db)
-    assert row_hashes(synthetic.database) == changed
+    undo_is_refused(synthetic.database, "1 pair\\(s\\) of run 1 changed after that run")
 
 
 @pytest.mark.parametrize(
