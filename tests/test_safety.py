@@ -282,6 +282,11 @@ def test_no_output_replaces_an_sqlite_file_under_another_name(synthetic, scores_
         assert "exists and is an SQLite database" in result.stderr
     assert log.read_bytes() == kept
     assert xdg(synthetic.database, "--undo", "-q").exit_code == 0
+    # A run through a name with other hard links says where its undo log is.
+    result = xdg(hard, "--scores", scores_file)
+    assert result.exit_code == 0
+    assert "has 2 hard links" in result.stderr and "undo through this name" in result.stderr
+    assert xdg(hard, "--undo", "-q").exit_code == 0
 
 
 def test_file_names_near_the_file_system_limit(synthetic, scores_file, tmp_path):

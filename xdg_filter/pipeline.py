@@ -8,6 +8,7 @@ parses options or prints; the CLI does that.
 from __future__ import annotations
 
 import dataclasses
+import os
 import tempfile
 import time
 from collections.abc import Callable
@@ -104,6 +105,12 @@ def run(
     warnings = [*decision.warnings, *output_warnings, *mapped.warnings]
     if listed.note:
         warnings.append(listed.note)
+    if edit is not None and (links := hard_links(options.database)) > 1:
+        warnings.append(
+            f"{options.database} has {links} hard links (names): its undo log "
+            f"{edit.undo_log} is named after this one, so undo through this name; a run "
+            "through another name keeps a log of its own"
+        )
     report = Report(
         database=options.database,
         scorer=scored.scorer,
@@ -135,6 +142,13 @@ def run(
         except KeyboardInterrupt:
             raise Interrupted(interrupted_message(options, edit, mark)) from None
     return report
+
+
+def hard_links(path: Path) -> int:
+    try:
+        return os.stat(path).st_nlink
+    except OSError:
+        return 1
 
 
 def write_html_report(report: Report, images: Path | None, folder: Path) -> None:
