@@ -21,7 +21,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from xdg_filter.colmap.sqlite_files import folder_target_problem, side_files
+from xdg_filter.colmap.sqlite_files import folder_target_problem, name_over_limit, side_files
 from xdg_filter.colmap.undo_log import lock_path, undo_log_path
 from xdg_filter.defaults import score_store_path
 from xdg_filter.errors import OutputError, UsageError
@@ -139,8 +139,10 @@ def check_file_target(out: Output, real: str, where: str) -> None:
     parent = os.path.dirname(real)
     if not os.path.isdir(parent):
         raise UsageError(f"{where}: the folder {parent} does not exist")
-    if (problem := name_too_long(real)) is not None:
-        raise UsageError(f"{where}: {problem}")
+    if (over := name_over_limit(real)) is not None:
+        raise UsageError(
+            f"{where}: the file name is too long ({over[0]} bytes; the limit is {over[1]})"
+        )
     if not os.access(parent, os.W_OK | os.X_OK):
         raise UsageError(f"{where}: the folder {parent} is read-only")
 
@@ -178,19 +180,6 @@ def check_own_sqlite(real: str, where: str) -> None:
             f"{where}: exists and is not a score store (it has the tables "
             f"{', '.join(sorted(tables))}); choose another path"
         )
-
-
-def name_too_long(path: str, extra: str = "") -> str | None:
-    """Why the file system cannot hold the name of ``path`` (+ ``extra``, a suffix added to
-    it), or None."""
-    name = os.path.basename(path) + extra
-    try:
-        limit = os.pathconf(os.path.dirname(path) or ".", "PC_NAME_MAX")
-    except (OSError, ValueError):
-        limit = 255
-    if len(os.fsencode(name)) > limit:
-        return f"the file name is too long ({len(os.fsencode(name))} bytes; the limit is {limit})"
-    return None
 
 
 def check_folder_target(real: str, where: str) -> None:

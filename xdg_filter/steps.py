@@ -136,24 +136,19 @@ def check_run_outputs(options: FilterOptions) -> None:
         )
         if problem:
             raise UsageError(problem)
-    if options.then_map:  # check_outputs has checked them as folders we may write
+    # The folders --then-map replaces numbered models in (check_outputs has checked them as
+    # folders we may write); none may hold what the run protects, reads or writes besides.
+    models = [out for out in planned if out.folder and out.option != "--report"]
+    if models:
         guarded = dict(protected)
         if options.images is not None:
             guarded[os.path.realpath(options.images)] = "the image folder"
         for out in planned:
-            if not out.folder or out.option == "--report":
+            if out not in models:
                 guarded.setdefault(os.path.realpath(out.path), f"the {out.option} output")
-        for option, output in model_outputs(options):
-            check_models_hold_nothing(output, option, guarded)
-            refuse_foreign_models(output, options.overwrite)
-
-
-def model_outputs(options: FilterOptions) -> list[tuple[str, Path]]:
-    """(option, folder) of every model folder a --then-map run replaces models in."""
-    folders = [("--output", options.map_output)]
-    if options.compare:
-        folders.append(("--output (unfiltered)", options.unfiltered_output))
-    return folders
+        for out in models:
+            check_models_hold_nothing(out.path, out.option, guarded)
+            refuse_foreign_models(out.path, options.overwrite)
 
 
 @dataclass(frozen=True)

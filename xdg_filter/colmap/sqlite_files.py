@@ -76,17 +76,11 @@ def is_read_only(path: Path) -> bool:
 def check_can_write(path: Path) -> None:
     # SQLite in WAL mode also creates database.db-wal / -shm beside the file, and the undo log
     # goes there too, so the folder must be writable as well as the file.
-    real = os.path.realpath(path)
     longest = ".xdg-undo.sqlite-journal"  # the longest name written beside the database
-    name = os.fsencode(os.path.basename(real) + longest)
-    try:
-        limit = os.pathconf(os.path.dirname(real) or ".", "PC_NAME_MAX")
-    except (OSError, ValueError):
-        limit = 255
-    if len(name) > limit:
+    if (over := name_over_limit(os.path.realpath(path), longest)) is not None:
         raise DatabaseReadOnly(
-            f"{path}: the file name is too long for the undo log beside it ({len(name)} "
-            f"bytes with '{longest}'; the limit is {limit}); rename the database, or use "
+            f"{path}: the file name is too long for the undo log beside it ({over[0]} "
+            f"bytes with '{longest}'; the limit is {over[1]}); rename the database, or use "
             "--dry-run"
         )
     if is_read_only(path):
@@ -100,6 +94,17 @@ def check_can_write(path: Path) -> None:
             "log can be written beside the database; use --dry-run, or copy the database to a "
             "writable place"
         )
+
+
+def name_over_limit(path: str, extra: str = "") -> tuple[int, int] | None:
+    """(bytes, the file system's limit) when the name of ``path`` plus ``extra`` (a suffix
+    that will be added to it) is too long for its folder, else None."""
+    name = os.fsencode(os.path.basename(path) + extra)
+    try:
+        limit = os.pathconf(os.path.dirname(path) or ".", "PC_NAME_MAX")
+    except (OSError, ValueError):
+        limit = 255
+    return (len(name), limit) if len(name) > limit else None
 
 
 def folder_target_problem(path: str) -> str | None:

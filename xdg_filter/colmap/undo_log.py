@@ -63,16 +63,19 @@ def column_list(names: Sequence[str]) -> str:
     return ", ".join(map(quoted, names))
 
 
-def undo_log_path(database: Path) -> Path:
+def beside_database(database: Path, suffix: str) -> Path:
     """Beside the file itself: a database reached through a symlink keeps one undo log (and
     one lock) whichever name reaches it."""
     real = Path(os.path.realpath(database))
-    return real.with_name(real.name + UNDO_SUFFIX)
+    return real.with_name(real.name + suffix)
+
+
+def undo_log_path(database: Path) -> Path:
+    return beside_database(database, UNDO_SUFFIX)
 
 
 def lock_path(database: Path) -> Path:
-    real = Path(os.path.realpath(database))
-    return real.with_name(real.name + LOCK_SUFFIX)
+    return beside_database(database, LOCK_SUFFIX)
 
 
 class RunLocks:
@@ -438,23 +441,18 @@ class UndoLog:
             "corrupt the database)"
         )
 
-    def latest_applied(self) -> sqlite3.Row | None:
+    def _run(self, where: str, params: tuple = ()) -> sqlite3.Row | None:
         self.conn.row_factory = sqlite3.Row
         try:
-            return self.conn.execute(
-                "SELECT * FROM undo.runs WHERE state = 'applied' ORDER BY run_id DESC LIMIT 1"
-            ).fetchone()
+            return self.conn.execute(f"SELECT * FROM undo.runs WHERE {where}", params).fetchone()
         finally:
             self.conn.row_factory = None
 
+    def latest_applied(self) -> sqlite3.Row | None:
+        return self._run("state = 'applied' ORDER BY run_id DESC LIMIT 1")
+
     def run_row(self, run_id: int) -> sqlite3.Row | None:
-        self.conn.row_factory = sqlite3.Row
-        try:
-            return self.conn.execute(
-                "SELECT * FROM undo.runs WHERE run_id = ?", (run_id,)
-            ).fetchone()
-        finally:
-            self.conn.row_factory = None
+        return self._run("run_id = ?", (run_id,))
 
     def run_fields(self, run_id: int) -> tuple[RemoveMode, list[str], dict[str, list[str]]]:
         """(remove mode, tables, columns per table) of a run, checked: a log damaged or edited
@@ -523,10 +521,7 @@ class UndoLog:
             if not self.locks.try_acquire(run_id):
                 continue  # its owner is alive: it settles the run itself
             try:
-                mode, tables, _ = self.run_fields(run_id)
-                if not self.is_restored(run_id, tables) and not self.pairs_not_in_edited_state(
-                    run_id, mode, tables
-                ):
+                if self.outcome(run_id) == "applied":
                     found.append(run_id)
             finally:
                 self.locks.release(run_id)
@@ -571,11 +566,11 @@ class UndoLog:
         state = self.state(run_id)
         if state != "pending":
             return "gone" if state is None else state
-        mode, tables, _ = self.run_fields(run_id)
-        if self.is_restored(run_id, tables):
+        outcome = self.outcome(run_id)
+        if outcome == "dropped":
             self.drop_run(run_id)
             return "dropped"
-        if not self.pairs_not_in_edited_state(run_id, mode, tables):
+        if outcome == "applied":
             self.set_state(run_id, "applied")
             return "applied"
         raise UndoError(
@@ -583,6 +578,16 @@ class UndoLog:
             "its state before nor after that run; restore from a backup or inspect the "
             "undo log by hand"
         )
+
+    def outcome(self, run_id: int) -> str | None:
+        """What the database says of a pending run, writing nothing: "dropped" (it is as
+        before the run), "applied" (the edit committed) or None (neither)."""
+        mode, tables, _ = self.run_fields(run_id)
+        if self.is_restored(run_id, tables):
+            return "dropped"
+        if not self.pairs_not_in_edited_state(run_id, mode, tables):
+            return "applied"
+        return None
 
     def drop_run(self, run_id: int) -> None:
         self.conn.execute("BEGIN")
