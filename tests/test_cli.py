@@ -131,6 +131,26 @@ def test_scores_out_round_trips_image_names_that_look_like_comments_or_line_brea
     assert second["removed"] == first["removed"] and second["pairs"] == first["pairs"]
 
 
+def test_an_image_name_with_a_carriage_return_cannot_reach_a_score_file(synthetic, tmp_path):
+    """A CR would be dropped as a CRLF's on reading, so such a name cannot round-trip: the
+    database check refuses the name before anything is scored (exit 5), and the TSV writer,
+    for library callers that bypass it, refuses it too."""
+    from xdg_filter.errors import ScoresError
+    from xdg_filter.scorers.file import check_tsv_safe
+
+    conn = sqlite3.connect(synthetic.database)
+    conn.execute("UPDATE images SET name = 'A\rx.png' WHERE image_id = 1")
+    conn.commit()
+    conn.close()
+    exported = tmp_path / "exported.tsv"
+    result = xdg(synthetic.database, "--scorer", "geometric", "--dry-run", "--scores-out", exported)
+    assert result.exit_code == ExitCode.NOT_COLMAP, result.stderr
+    assert "image names must be non-empty text" in result.stderr
+    assert not exported.exists()
+    with pytest.raises(ScoresError, match="carriage return; cannot write TSV"):
+        check_tsv_safe("A.png", "A\rx.png")
+
+
 def test_a_header_naming_a_column_twice_is_an_error(synthetic, tmp_path):
     ambiguous = tmp_path / "ambiguous.tsv"
     ambiguous.write_text("image1\timage2\tp_match\tp_match\n")
