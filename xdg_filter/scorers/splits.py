@@ -27,10 +27,10 @@ def candidate_sides(
     tree_edges = edges[tree]
     weakest = np.argsort(weights[tree], kind="stable").tolist()
     sides = [tree_side(num_nodes, tree_edges, cut) for cut in weakest[:max_splits]]
-    sides += [
-        tree_middle(num_nodes, tree_edges, a, b)
-        for a, b in itertools.combinations(weakest[:pair_cuts], 2)
-    ]
+    for a, b in itertools.combinations(weakest[:pair_cuts], 2):
+        middle = tree_middle(num_nodes, tree_edges, a, b)
+        if middle is not None:
+            sides.append(middle)
     order = spectral_order(num_nodes, edges, weights)
     for cut in np.linspace(2, num_nodes - 2, max(0, min(max_splits, num_nodes - 3))):
         side = np.zeros(num_nodes, dtype=bool)
@@ -115,15 +115,21 @@ def tree_side(num_nodes: int, tree_edges: np.ndarray, cut: int) -> np.ndarray:
     return label == label[int(tree_edges[cut, 0])]
 
 
-def tree_middle(num_nodes: int, tree_edges: np.ndarray, cut_a: int, cut_b: int) -> np.ndarray:
+def tree_middle(
+    num_nodes: int, tree_edges: np.ndarray, cut_a: int, cut_b: int
+) -> np.ndarray | None:
     """Boolean mask of the part of the tree between edges ``cut_a`` and ``cut_b``.
 
     Removing two tree edges leaves three parts; the two outer ones are single-edge sides
     already, the middle one (touching both removed edges) is not: it is a group that hangs on
-    the rest by two weak links, as one half of a ring of views does.
+    the rest by two weak links, as one half of a ring of views does. None when the two edges
+    lie in different trees of a spanning forest (a graph in several pieces): nothing lies
+    between them.
     """
     label = tree_components(num_nodes, tree_edges, [cut_a, cut_b])
     ends_a = {int(label[n]) for n in tree_edges[cut_a].tolist()}
     ends_b = {int(label[n]) for n in tree_edges[cut_b].tolist()}
-    (middle,) = ends_a & ends_b
-    return label == middle
+    middle = ends_a & ends_b
+    if not middle:
+        return None
+    return label == middle.pop()
