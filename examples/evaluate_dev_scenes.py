@@ -61,6 +61,7 @@ SENSITIVITY = {
     "occlusion_margin": (1.1, 1.05, 1.15),
     "pair_cuts": (8, 4, 12),
     "max_depth": (4, 2, 6),
+    "conflict_window": (0.06, 0.03, 0.09),
     "max_rounds": (3, 2, 5),
     # A ratio above 1: -/+50 % of its margin above 1.
     "relocalise_ratio": (1.5, 1.25, 1.75),

@@ -88,6 +88,45 @@ def test_the_candidate_splits_hold_the_ring_half_once_and_no_split_twice():
     assert candidate_sides(3, np.zeros((0, 2), dtype=np.int64), np.zeros(0), 64, 8) == []
 
 
+def test_two_weak_edges_in_different_pieces_of_a_graph_have_no_part_between_them():
+    """A side whose images fall in two pieces (no pair joins them) has a spanning forest; two
+    of its weak edges in different trees have nothing between them (a traceback before)."""
+    edges = np.array([(0, 1), (1, 2), (2, 3), (4, 5), (5, 6), (6, 7)])  # two chains, unjoined
+    weights = np.array([2.0, 9.0, 9.0, 3.0, 9.0, 9.0])
+    tree_edges = edges[maximum_spanning_tree(8, edges, weights)]
+    assert len(tree_edges) == 6
+    first, second = (int(np.flatnonzero((tree_edges == e).all(1))[0]) for e in ([0, 1], [4, 5]))
+    assert tree_middle(8, tree_edges, first, second) is None
+    sides = candidate_sides(8, edges, weights, max_splits=64, pair_cuts=8)
+    assert sides and all(s.dtype == bool and s.shape == (8,) for s in sides)
+
+
+def test_the_conductance_of_the_weak_link_between_two_cliques_is_the_lowest():
+    from xdg_filter.scorers.splits import conductance
+
+    edges, weights = _two_cliques(4, weak=1.0)
+    cliques = np.arange(8) < 4
+    assert conductance(8, edges, weights, cliques) == pytest.approx(1.0 / (6 * 10 * 2 + 1))
+    one_node = np.arange(8) == 0  # the plain cut favours it (30); its volume is small
+    assert conductance(8, edges, weights, one_node) == pytest.approx(1.0)
+    assert conductance(8, edges, weights, ~cliques) == conductance(8, edges, weights, cliques)
+    assert conductance(8, edges, np.zeros(len(edges)), cliques) == float("inf")
+
+
+def test_of_the_splits_near_the_largest_conflict_the_weakest_cut_is_taken():
+    from xdg_filter.scorers.conflict import weakest_near_best
+
+    conflicts = [0.816, 0.81, 0.795, 0.60]
+    cuts = [0.30, 0.28, 0.21, 0.05]  # the last cuts weakest but conflicts far less
+    assert weakest_near_best(conflicts, cuts, window=0.06) == 2
+    assert weakest_near_best(conflicts, cuts, window=0.01) == 1
+    assert weakest_near_best(conflicts, cuts, window=0.0) == 0  # the largest conflict alone
+    assert weakest_near_best(conflicts, cuts, window=0.5) == 3
+    assert weakest_near_best([0.8, 0.8], [0.2, 0.2], window=0.06) == 0  # a tie: the first
+    with pytest.raises(ValueError, match="conflict_window"):
+        ConflictScorer(conflict_window=-0.1)
+
+
 def test_the_spectral_order_puts_each_clique_on_one_side():
     edges, weights = _two_cliques(6, weak=1.0)
     order = spectral_order(12, edges, weights)
@@ -168,6 +207,57 @@ def test_the_turntable_folded_unfiltered_maps_correctly_in_one_model_after_the_s
     assert report.models[0].num_reg_images == len(turntable.images)
 
 
+@pytest.mark.slow
+def test_inside_the_sides_of_the_folds_split_only_doppelganger_pairs_are_contradicted(turntable):
+    """Step 5, inside the sides: in the turntable's folded first reconstruction the fold's
+    split is taken, and the pairs between two images of one side that the model contradicts
+    are doppelganger pairs the split left (measured on seeds 0-10 of every rendered kind: 870
+    of 891 such pairs were doppelgangers, 16 had four fifths of their inliers true, none of
+    them on a turntable). Turned off, the same round removes fewer pairs."""
+    from xdg_filter.scorers.conflict import first_reconstruction, pairs_inside
+
+    inputs = _inputs(turntable.database_path, turntable.image_path)
+    pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
+    with ColmapDatabase.open(turntable.database_path, writable=False) as db:
+        inliers = {r.pair_id: r.inlier_matches for r in db.iter_two_view_geometries()}
+    models, _ = first_reconstruction(turntable.database_path, turntable.image_path)
+    views = [ModelView.from_reconstruction(m) for m in models]
+    scorer = ConflictScorer()
+    view = max(views, key=lambda v: v.num_images)
+    inside = pairs_inside(view, pairs)
+    pair_ids = np.array([x[0] for x in inside])
+    edges = np.array([(x[1], x[2]) for x in inside])
+    scorer._cache = {}
+    used, weight = scorer.pair_usage(view, edges, [inliers.get(int(q)) for q in pair_ids])
+    taken = scorer.find_splits(view, edges, weight, np.arange(view.num_images), 0)
+    assert taken, "the fold's split"
+    found = scorer.contradicted_within(view, edges, pair_ids, taken, inliers)
+    assert len(found) >= 5
+    doppelgangers = set(turntable.doppelganger_pair_ids)
+    true_share = {pair.pair_id: pair.true_inlier_ratio for pair in turntable.pairs}
+    for k, value in found:
+        assert value < scorer.contradicted_share
+        assert true_share[int(pair_ids[k])] < 0.8
+    assert sum(int(pair_ids[k]) in doppelgangers for k, _ in found) >= 0.9 * len(found)
+    # No pair across a split, and every pair is inside one side of every taken split.
+    for split in taken:
+        a, b = set(split.group.tolist()), set(split.other.tolist())
+        for k, _ in found:
+            i, j = edges[k].tolist()
+            assert not ({i, j} & a and {i, j} & b)
+
+    p_on, details_on = scorer.score_models(views, pairs, inliers)
+    p_off, details_off = ConflictScorer(contradicted_inside=False).score_models(
+        views, pairs, inliers
+    )
+    assert details_on["contradicted_inside"] == len(found)
+    assert details_off["contradicted_inside"] == 0
+    removed_on = {q for q, v in p_on.items() if v < 0.8}
+    removed_off = {q for q, v in p_off.items() if v < 0.8}
+    assert removed_on == removed_off | {int(pair_ids[k]) for k, _ in found}
+    assert len(removed_on) > len(removed_off)
+
+
 @pytest.fixture(scope="module")
 def turntable_known(turntable, tmp_path_factory):
     """The turntable's correct model: mapped without its doppelganger pairs."""
@@ -246,7 +336,7 @@ def test_an_image_moved_to_its_twins_place_is_found_and_nothing_else(turntable, 
     assert found[0].elsewhere >= 1.5 * found[0].support
 
 
-def test_the_evidence_line_counts_the_images_explained_better_elsewhere():
+def test_the_evidence_line_counts_the_images_explained_better_elsewhere_and_the_pairs_inside():
     from xdg_filter.scorers.conflict import looked_at
 
     rounds = [
@@ -266,6 +356,10 @@ def test_the_evidence_line_counts_the_images_explained_better_elsewhere():
     del details["contradicted"]
     rounds[0]["misplaced_images"] = []
     assert "elsewhere" not in looked_at(details, 10)
+    assert "inside" not in looked_at(details, 10)
+    rounds[0]["splits"] = [{"images": [5, 5], "conflict": 0.9, "pairs_across": 4}]
+    rounds[0]["contradicted_inside"] = 2
+    assert "1 split(s) cut (2 pair(s) inside their sides contradicted)" in looked_at(details, 10)
 
 
 def test_a_relocalise_ratio_of_one_or_less_is_refused():

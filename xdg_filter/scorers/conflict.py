@@ -31,8 +31,18 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    visible unique points, else no verdict); the pair's conflict is the mean of its judged
    directions, the split's the mean over its judged pairs. (Plain occupancy, "j observes some
    unique-to-B point there", saturated on dense real images: the fountain control scored 0.92.)
-4. **Recursion**: the split with the largest conflict is taken when it reaches
-   ``min_conflict``; each side is then searched again on its own, up to ``max_depth`` levels.
+4. **Recursion**: a split is taken when the largest conflict reaches ``min_conflict``; each
+   side is then searched again on its own, up to ``max_depth`` levels. Which split: the
+   conflict says *that* two groups contradict each other, less well *where* their boundary
+   runs: the images at a fold's seam see little that is unique (an end view filled by the
+   duplicated face), so moving them across barely changes it (a duplicates scene: 0.795-0.816
+   with the boundary anywhere among four such views). Of the candidate splits within
+   ``conflict_window`` (0.06) of the largest conflict (and reaching ``min_conflict``), the
+   weakest cut is taken: the lowest conductance of the camera graph (the edge weight across
+   over the lighter side's, :func:`~xdg_filter.scorers.splits.conductance`), the principle
+   Heinly's candidates come from (the weakest links of the camera graph). A boundary one
+   view off removes the strong true pairs among the seam's views, which the next mapping then
+   misses; ``conflict_window=0`` takes the largest conflict alone (the first version).
 5. **p(match)**: a candidate pair across a taken split gets ``p = 1 - u``, ``u`` the share of
    its inliers that the folded model fused into one 3D point (a pair the fold used). A pair
    across the split that the model did not use (a true pair at the seam of the fold, whose
@@ -41,6 +51,13 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    the seam pairs too and left the turntable in two models.) Every other pair gets p = 1, and
    so does every pair the scorer cannot judge (an image not registered, or in another model):
    the scorer keeps what it cannot judge, and ``details`` counts those pairs.
+   **Inside the sides**: two images that no taken split separates are placed consistently,
+   as far as the split search can tell, so a pair of them whose inliers the model contradicts
+   (step 8's transfer test, :meth:`ConflictScorer.contradicted_within`) matched one copy in
+   one image to the other copy in the other: it goes in the same round, before the next
+   mapping can use it. (The fold's split removes the pairs across it; the doppelganger pairs
+   between two images of one side stayed for the next mapping, which could fold again on
+   them.) ``contradicted_inside=False`` turns it off.
 6. **Rounds**: the pairs below tau are set aside (DEGENERATE) in the private copy, which is
    mapped again, up to ``max_rounds`` times, until a round removes nothing: a fold joined
    through several groups comes apart one layer per round (duplicates seed 0 needed two).
@@ -78,6 +95,7 @@ from xdg_filter.scorers.model_view import ModelView, cell_index
 from xdg_filter.scorers.relocalise import misplaced_images
 from xdg_filter.scorers.splits import (
     candidate_sides,
+    conductance,
     maximum_spanning_tree,
     spectral_order,
     tree_side,
@@ -100,9 +118,11 @@ class ConflictScorer:
 
     Settings (see the module docstring): ``min_conflict`` (0.7), ``cell`` (0.05),
     ``min_projected`` (20), ``max_splits`` (64), ``pair_cuts`` (8), ``max_depth`` (4),
+    ``conflict_window`` (0.06; step 4),
     ``occlusion_margin`` (1.1), ``max_rounds`` (3), ``relocalise_ratio`` (1.5; step 7),
-    ``transfer_error`` (4.0) and ``contradicted_share`` (0.5; step 8); ``pair_rule``
-    ("used"; "conflict" is the measured alternative).
+    ``transfer_error`` (4.0) and ``contradicted_share`` (0.5; step 8, and inside the sides of
+    a taken split in every round: ``contradicted_inside``, True); ``pair_rule`` ("used";
+    "conflict" is the measured alternative).
     ``num_threads`` is pycolmap's for the mappings: 1 (the default) gives the same scores on
     every run; pycolmap's multi-threaded mapper does not (-1: all cores).
     """
@@ -119,6 +139,7 @@ class ConflictScorer:
         max_splits: int = 64,
         pair_cuts: int = 8,
         max_depth: int = 4,
+        conflict_window: float = 0.06,
         occlusion_margin: float = 1.1,
         pair_rule: str = "used",
         split_measure: str = "pooled",
@@ -127,9 +148,12 @@ class ConflictScorer:
         transfer_error: float | None = 4.0,
         contradicted_share: float = 0.5,
         num_threads: int = 1,
+        contradicted_inside: bool = True,
     ):
         if not 0.0 < min_conflict < 1.0:
             raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
+        if not 0.0 <= conflict_window < 1.0:
+            raise ValueError(f"conflict_window must be in [0, 1), got {conflict_window}")
         if not 0.0 < cell <= 1.0:
             raise ValueError(f"cell must be in (0, 1], got {cell}")
         if pair_rule not in ("used", "conflict"):
@@ -148,6 +172,7 @@ class ConflictScorer:
             raise ValueError(f"num_threads must be -1 (all cores) or >= 1, got {num_threads}")
         self.relocalise_ratio = relocalise_ratio
         self.transfer_error = transfer_error
+        self.contradicted_inside = contradicted_inside
         self.contradicted_share = contradicted_share
         self.pair_rule = pair_rule
         self.split_measure = split_measure
@@ -158,6 +183,7 @@ class ConflictScorer:
         self.max_splits = max_splits
         self.pair_cuts = pair_cuts
         self.max_depth = max_depth
+        self.conflict_window = conflict_window
         # A projected point deeper than this times the mean depth of what the image observes
         # in that cell is hidden behind it (the far side of an object), not missing from it.
         self.occlusion_margin = occlusion_margin
@@ -252,7 +278,7 @@ class ConflictScorer:
         """p(match) for ``pairs`` [(pair_id, image_id1, image_id2)] given pycolmap models (or
         :class:`ModelView` s)."""
         p = {pid: 1.0 for pid, _, _ in pairs}
-        judged, splits_taken, relocated = 0, [], []
+        judged, splits_taken, relocated, inside_removed = 0, [], [], 0
         for rec in models:
             view = rec if isinstance(rec, ModelView) else ModelView.from_reconstruction(rec)
             self._cache: dict = {}
@@ -263,7 +289,8 @@ class ConflictScorer:
             pair_ids = np.array([x[0] for x in inside], dtype=np.int64)
             edges = np.array([(x[1], x[2]) for x in inside], dtype=np.int64).reshape(-1, 2)
             used, weight = self.pair_usage(view, edges, [inliers.get(int(q)) for q in pair_ids])
-            for split in self.find_splits(view, edges, weight, np.arange(view.num_images), 0):
+            taken = self.find_splits(view, edges, weight, np.arange(view.num_images), 0)
+            for split in taken:
                 side = np.zeros(view.num_images, dtype=np.int8)
                 side[split.group], side[split.other] = 1, 2
                 across = side[edges[:, 0]] * side[edges[:, 1]] == 2
@@ -280,6 +307,12 @@ class ConflictScorer:
                         "pairs_across": int(across.sum()),
                     }
                 )
+            if taken and self.contradicted_inside and self.transfer_error is not None:
+                # Inside the sides (step 5): pairs of two consistently placed images.
+                found = self.contradicted_within(view, edges, pair_ids, taken, inliers)
+                for k, value in found:
+                    p[int(pair_ids[k])] = min(p[int(pair_ids[k])], value)
+                inside_removed += len(found)
             if self.relocalise_ratio is None:
                 continue
             matches = [inliers.get(int(q)) for q in pair_ids]
@@ -301,8 +334,30 @@ class ConflictScorer:
             "pairs_not_judged_kept": len(pairs) - judged,
             "splits": splits_taken,
             "misplaced_images": relocated,
+            "contradicted_inside": inside_removed,
         }
         return p, details
+
+    def contradicted_within(self, view: ModelView, edges, pair_ids, taken: list[Split], inliers):
+        """(edge index, p) of the pairs inside one side of every split in ``taken`` whose
+        transferred share (step 8) is below ``contradicted_share``: p is that share."""
+        side = np.zeros(view.num_images, dtype=np.int64)  # the deepest taken side of each image
+        for number, split in enumerate(taken):  # a parent split comes before its children
+            side[split.group], side[split.other] = 2 * number + 1, 2 * number + 2
+        within = np.flatnonzero(side[edges[:, 0]] == side[edges[:, 1]])
+        if len(within) == 0:
+            return []
+        shares = transferred_shares(
+            view,
+            edges[within],
+            [inliers.get(int(pair_ids[k])) for k in within],
+            self.transfer_error,
+        )
+        return [
+            (int(k), float(v))
+            for k, v in zip(within.tolist(), shares.tolist(), strict=True)
+            if v < self.contradicted_share  # NaN (too few inliers on 3D points) is False
+        ]
 
     def contradicted(self, views: list[ModelView], pairs, inliers) -> dict[int, float]:
         """Step 8: per pair of two images in one model, the share of its inliers the model
@@ -346,15 +401,20 @@ class ConflictScorer:
         keep = (local[edges[:, 0]] >= 0) & (local[edges[:, 1]] >= 0) & (weight > 0)
         sub_edges, sub_weight = local[edges[keep]], weight[keep]
         sides = candidate_sides(len(rows), sub_edges, sub_weight, self.max_splits, self.pair_cuts)
-        best: Split | None = None
+        found: list[tuple[Split, np.ndarray]] = []
         for side in sides:
             if side.sum() < 2 or (~side).sum() < 2:
                 continue
             conflict, per_pair = self.split_conflict(view, edges, rows[side], rows[~side])
-            if per_pair and (best is None or conflict > best.conflict):
-                best = Split(rows[side], rows[~side], conflict, len(per_pair), per_pair)
-        if best is None or best.conflict < self.min_conflict:
+            if per_pair and conflict >= self.min_conflict:
+                found.append(
+                    (Split(rows[side], rows[~side], conflict, len(per_pair), per_pair), side)
+                )
+        if not found:
             return []
+        cuts = [conductance(len(rows), sub_edges, sub_weight, side) for _, side in found]
+        conflicts = [split.conflict for split, _ in found]
+        best = found[weakest_near_best(conflicts, cuts, self.conflict_window)][0]
         return [
             best,
             *self.find_splits(view, edges, weight, best.group, depth + 1),
@@ -460,6 +520,15 @@ class ConflictScorer:
         return self._cache[key]
 
 
+def weakest_near_best(conflicts: list[float], cuts: list[float], window: float) -> int:
+    """Index of the split to take (step 4): of those whose conflict lies within ``window`` of
+    the largest, the one with the weakest cut (lowest conductance); the larger conflict, then
+    the first, on a tie."""
+    top = max(conflicts)
+    near = [k for k, c in enumerate(conflicts) if c >= top - window]
+    return min(near, key=lambda k: (cuts[k], -conflicts[k], k))
+
+
 def pairs_inside(view: ModelView, pairs) -> list[tuple[int, int, int]]:
     """(pair_id, row1, row2) of the ``pairs`` [(pair_id, image_id1, image_id2)] whose two
     images are both in ``view``."""
@@ -472,11 +541,13 @@ def looked_at(details: dict, num_pairs: int) -> str:
     rounds = details["rounds"]
     cut = sum(len(r["splits"]) for r in rounds)
     moved = sum(len(r.get("misplaced_images", [])) for r in rounds)
+    inside = sum(r.get("contradicted_inside", 0) for r in rounds)
     return (
         f"{len(rounds)} mapping round(s) of a private copy ({details['mapping_seconds']:.0f} s), "
         f"first: {rounds[0]['models']} model(s); judged {details['pairs_judged']} of {num_pairs} "
         f"pairs, kept {details['pairs_not_judged_kept']} it could not judge (an image not "
         f"registered, or the two in different models); {cut} split(s) cut"
+        + (f" ({inside} pair(s) inside their sides contradicted)" if inside else "")
         + (f", {moved} image(s) explained better elsewhere" if moved else "")
         + (
             f", {details['contradicted']} pair(s) the last model contradicts"

@@ -42,6 +42,18 @@ def candidate_sides(
     return list(unique.values())
 
 
+def conductance(num_nodes: int, edges: np.ndarray, weights: np.ndarray, side: np.ndarray) -> float:
+    """The weight of the edges across ``side`` (a boolean mask) over the lighter side's volume
+    (the summed weights of the edges at its nodes): how weakly the two sides hang together,
+    not favouring a side of one node as the plain cut would."""
+    across = side[edges[:, 0]] != side[edges[:, 1]]
+    degree = np.bincount(edges[:, 0], weights, num_nodes) + np.bincount(
+        edges[:, 1], weights, num_nodes
+    )
+    volume = min(degree[side].sum(), degree[~side].sum())
+    return float(weights[across].sum() / volume) if volume > 0 else float("inf")
+
+
 def maximum_spanning_tree(num_nodes: int, edges: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Kruskal: indices of the edges of a maximum spanning forest (union-find, no N x N)."""
     parent = np.arange(num_nodes)
