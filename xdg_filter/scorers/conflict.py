@@ -312,7 +312,7 @@ class ConflictScorer:
                 found = self.contradicted_within(view, edges, pair_ids, taken, inliers)
                 for k, value in found:
                     p[int(pair_ids[k])] = min(p[int(pair_ids[k])], value)
-                inside_removed += len(found)
+                inside_removed += sum(value < KEEP_THRESHOLD for _, value in found)
             if self.relocalise_ratio is None:
                 continue
             matches = [inliers.get(int(q)) for q in pair_ids]
