@@ -28,6 +28,12 @@ def _inputs(database, images=None) -> ScoringInputs:
     return ScoringInputs(candidates, database, images, names)
 
 
+def _all_inliers(database) -> dict:
+    """Every verified pair's inlier matches, by pair id."""
+    with ColmapDatabase.open(database, writable=False) as db:
+        return {r.pair_id: r.inlier_matches for r in db.iter_two_view_geometries()}
+
+
 def _two_cliques(size: int, weak: float):
     """Two cliques of ``size`` nodes, joined by one edge of weight ``weak``."""
     edges, weights = [], []
@@ -218,8 +224,7 @@ def test_inside_the_sides_of_the_folds_split_only_doppelganger_pairs_are_contrad
 
     inputs = _inputs(turntable.database_path, turntable.image_path)
     pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
-    with ColmapDatabase.open(turntable.database_path, writable=False) as db:
-        inliers = {r.pair_id: r.inlier_matches for r in db.iter_two_view_geometries()}
+    inliers = _all_inliers(turntable.database_path)
     models, _ = first_reconstruction(turntable.database_path, turntable.image_path)
     views = [ModelView.from_reconstruction(m) for m in models]
     scorer = ConflictScorer()
@@ -228,10 +233,11 @@ def test_inside_the_sides_of_the_folds_split_only_doppelganger_pairs_are_contrad
     pair_ids = np.array([x[0] for x in inside])
     edges = np.array([(x[1], x[2]) for x in inside])
     scorer._cache = {}
-    used, weight = scorer.pair_usage(view, edges, [inliers.get(int(q)) for q in pair_ids])
+    matches = [inliers.get(int(q)) for q in pair_ids]
+    used, weight = scorer.pair_usage(view, edges, matches)
     taken = scorer.find_splits(view, edges, weight, np.arange(view.num_images), 0)
     assert taken, "the fold's split"
-    found = scorer.contradicted_within(view, edges, pair_ids, taken, inliers)
+    found = scorer.contradicted_within(view, edges, matches, taken)
     assert len(found) >= 5
     doppelgangers = set(turntable.doppelganger_pair_ids)
     true_share = {pair.pair_id: pair.true_inlier_ratio for pair in turntable.pairs}
@@ -281,8 +287,7 @@ def test_the_correct_model_contradicts_the_doppelganger_pairs_and_no_true_pair(
     115 of seed 0)."""
     inputs = _inputs(turntable.database_path)  # every verified pair, the doppelgangers too
     pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
-    with ColmapDatabase.open(turntable.database_path, writable=False) as db:
-        inliers = {r.pair_id: r.inlier_matches for r in db.iter_two_view_geometries()}
+    inliers = _all_inliers(turntable.database_path)
     scorer = ConflictScorer()
     shares = scorer.contradicted([ModelView.from_reconstruction(turntable_known)], pairs, inliers)
     assert len(shares) >= 0.9 * len(pairs)  # the rest: too few inliers on 3D points
@@ -305,8 +310,7 @@ def test_an_image_moved_to_its_twins_place_is_found_and_nothing_else(turntable, 
     rec = turntable_known
     view = ModelView.from_reconstruction(rec)
     inputs = _inputs(turntable.database_path)  # every verified pair, the doppelgangers too
-    with ColmapDatabase.open(turntable.database_path, writable=False) as db:
-        inliers = {r.pair_id: r.inlier_matches for r in db.iter_two_view_geometries()}
+    inliers = _all_inliers(turntable.database_path)
     row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
     inside = [c for c in inputs.candidates if c.image_id1 in row and c.image_id2 in row]
     edges = np.array([(row[c.image_id1], row[c.image_id2]) for c in inside])

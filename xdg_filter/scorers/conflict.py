@@ -288,7 +288,8 @@ class ConflictScorer:
             judged += len(inside)
             pair_ids = np.array([x[0] for x in inside], dtype=np.int64)
             edges = np.array([(x[1], x[2]) for x in inside], dtype=np.int64).reshape(-1, 2)
-            used, weight = self.pair_usage(view, edges, [inliers.get(int(q)) for q in pair_ids])
+            matches = [inliers.get(int(q)) for q in pair_ids]  # per edge, for every step
+            used, weight = self.pair_usage(view, edges, matches)
             taken = self.find_splits(view, edges, weight, np.arange(view.num_images), 0)
             for split in taken:
                 side = np.zeros(view.num_images, dtype=np.int8)
@@ -309,13 +310,12 @@ class ConflictScorer:
                 )
             if taken and self.contradicted_inside and self.transfer_error is not None:
                 # Inside the sides (step 5): pairs of two consistently placed images.
-                found = self.contradicted_within(view, edges, pair_ids, taken, inliers)
+                found = self.contradicted_within(view, edges, matches, taken)
                 for k, value in found:
                     p[int(pair_ids[k])] = min(p[int(pair_ids[k])], value)
                 inside_removed += sum(value < KEEP_THRESHOLD for _, value in found)
             if self.relocalise_ratio is None:
                 continue
-            matches = [inliers.get(int(q)) for q in pair_ids]
             for found in misplaced_images(view, edges, matches, self.relocalise_ratio):
                 # One image folded alone (step 7): its pairs as across a split of its own.
                 for k in found.edges.tolist():
@@ -338,9 +338,10 @@ class ConflictScorer:
         }
         return p, details
 
-    def contradicted_within(self, view: ModelView, edges, pair_ids, taken: list[Split], inliers):
+    def contradicted_within(self, view: ModelView, edges, matches: list, taken: list[Split]):
         """(edge index, p) of the pairs inside one side of every split in ``taken`` whose
-        transferred share (step 8) is below ``contradicted_share``: p is that share."""
+        transferred share (step 8) is below ``contradicted_share``: p is that share.
+        ``matches``: each edge's inlier matches."""
         side = np.zeros(view.num_images, dtype=np.int64)  # the deepest taken side of each image
         for number, split in enumerate(taken):  # a parent split comes before its children
             side[split.group], side[split.other] = 2 * number + 1, 2 * number + 2
@@ -348,10 +349,7 @@ class ConflictScorer:
         if len(within) == 0:
             return []
         shares = transferred_shares(
-            view,
-            edges[within],
-            [inliers.get(int(pair_ids[k])) for k in within],
-            self.transfer_error,
+            view, edges[within], [matches[k] for k in within], self.transfer_error
         )
         return [
             (int(k), float(v))
