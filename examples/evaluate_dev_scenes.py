@@ -19,7 +19,7 @@ if never photographed; the cache is untouched): what a scene is without its hard
 
 ``--sensitivity`` maps the conflict scorer's first reconstruction once per scene and then
 scores it with every setting at its default and at -50 % / +50 % (one setting changed at a
-time), printing the verdict of each cell.
+time; ``keep_across``, a rule, off), printing the verdict of each cell.
 """
 
 from __future__ import annotations
@@ -67,6 +67,8 @@ SENSITIVITY = {
     "relocalise_ratio": (1.5, 1.25, 1.75),
     "transfer_error": (4.0, 2.0, 6.0),
     "contradicted_share": (0.5, 0.25, 0.75),
+    # A rule, not a number: on and off.
+    "keep_across": (True, False),
 }
 
 
@@ -193,7 +195,8 @@ def sensitivity_row(demo: DemoScene, workdir: Path) -> dict:
             settings = {} if value == default else {name: value}
             scorer = ConflictScorer(**settings)
             p, _ = scorer.score_rounds(demo.database_path, demo.image_path, pairs, inliers, first)
-            key = "default" if value == default else f"{name}={value:g}"
+            shown = str(value) if isinstance(value, bool) else f"{value:g}"
+            key = "default" if value == default else f"{name}={shown}"
             row[key] = judge(demo, removed_by(p), workdir)["verdict"]
     return row
 

@@ -14,6 +14,7 @@ from xdg_filter.scorers.base import ScoringInputs
 from xdg_filter.scorers.conflict import (
     ConflictScorer,
     maximum_spanning_tree,
+    pairs_inside,
     spectral_order,
     tree_side,
 )
@@ -220,7 +221,7 @@ def test_inside_the_sides_of_the_folds_split_only_doppelganger_pairs_are_contrad
     are doppelganger pairs the split left (measured on seeds 0-10 of every rendered kind: 870
     of 891 such pairs were doppelgangers, 16 had four fifths of their inliers true, none of
     them on a turntable). Turned off, the same round removes fewer pairs."""
-    from xdg_filter.scorers.conflict import first_reconstruction, pairs_inside
+    from xdg_filter.scorers.conflict import first_reconstruction
 
     inputs = _inputs(turntable.database_path, turntable.image_path)
     pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
@@ -235,8 +236,11 @@ def test_inside_the_sides_of_the_folds_split_only_doppelganger_pairs_are_contrad
     scorer._cache = {}
     matches = [inliers.get(int(q)) for q in pair_ids]
     used, weight = scorer.pair_usage(view, edges, matches)
-    taken = scorer.find_splits(view, edges, weight, np.arange(view.num_images), 0)
+    taken = scorer.find_splits(view, edges, weight, np.arange(view.num_images), 0, used)
     assert taken, "the fold's split"
+    for split in taken:  # the seam's true pairs, which the fold could not explain, stay
+        _, values = scorer.across_scores(view, edges, split, used)
+        assert np.sum(values >= 0.8) >= 10
     found = scorer.contradicted_within(view, edges, matches, taken)
     assert len(found) >= 5
     doppelgangers = set(turntable.doppelganger_pair_ids)
@@ -276,6 +280,41 @@ def turntable_known(turntable, tmp_path_factory):
     models = run_mapping(folder / "database.db", turntable.image_path, folder / "sparse")
     assert fold_report(models, turntable).one_model
     return models[0]
+
+
+@pytest.mark.slow
+def test_no_split_of_a_correct_model_is_taken_when_it_would_keep_no_pair_across(
+    turntable, turntable_known
+):
+    """The correct model with its true pairs only (what a round sees once the doppelganger
+    pairs are gone) uses every pair, so a split of it would remove every pair across it and
+    make two models of one: with ``min_conflict`` lowered until splits of it qualify, none is
+    taken; without the rule they are, each removing every pair across."""
+    doppelgangers = set(turntable.doppelganger_pair_ids)
+    pairs = [
+        (c.pair_id, c.image_id1, c.image_id2)
+        for c in _inputs(turntable.database_path).candidates
+        if c.pair_id not in doppelgangers
+    ]
+    inliers = _all_inliers(turntable.database_path)
+    view = ModelView.from_reconstruction(turntable_known)
+    inside = pairs_inside(view, pairs)
+    edges = np.array([(x[1], x[2]) for x in inside])
+    matches = [inliers.get(x[0]) for x in inside]
+    rows = np.arange(view.num_images)
+    loose = ConflictScorer(min_conflict=0.25, keep_across=False)
+    loose._cache = {}
+    used, weight = loose.pair_usage(view, edges, matches)
+    cut = loose.find_splits(view, edges, weight, rows, 0, used)
+    assert cut, "a lowered min_conflict finds splits of the correct model"
+    for split in cut:
+        _, values = loose.across_scores(view, edges, split, used)
+        assert np.all(values < 0.8)  # each removes every pair across it
+    guarded = ConflictScorer(min_conflict=0.25)
+    guarded._cache = {}
+    assert guarded.find_splits(view, edges, weight, rows, 0, used) == []
+    p, details = guarded.score_models([view], pairs, inliers)
+    assert details["splits"] == []
 
 
 @pytest.mark.slow

@@ -43,6 +43,14 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    Heinly's candidates come from (the weakest links of the camera graph). A boundary one
    view off removes the strong true pairs among the seam's views, which the next mapping then
    misses; ``conflict_window=0`` takes the largest conflict alone (the first version).
+   **A split must keep a pair across it** (``keep_across``): a fold leaves true pairs across
+   its split that the folded model could not explain (step 5 keeps them, and they join the
+   two groups correctly in the next mapping). A cut through a correctly placed model has none:
+   the model used every pair across it, so step 5 would remove them all and the next mapping
+   would make two models of one (a duplicates scene: the second round's correct model had a
+   split at 0.721 across which all 27 pairs were used, and came out in three models). Such a
+   candidate is passed over. The price: a fold whose two groups share no true pair at all is
+   left as it is (no mapping could join them correctly either).
 5. **p(match)**: a candidate pair across a taken split gets ``p = 1 - u``, ``u`` the share of
    its inliers that the folded model fused into one 3D point (a pair the fold used). A pair
    across the split that the model did not use (a true pair at the seam of the fold, whose
@@ -118,7 +126,7 @@ class ConflictScorer:
 
     Settings (see the module docstring): ``min_conflict`` (0.7), ``cell`` (0.05),
     ``min_projected`` (20), ``max_splits`` (64), ``pair_cuts`` (8), ``max_depth`` (4),
-    ``conflict_window`` (0.06; step 4),
+    ``conflict_window`` (0.06) and ``keep_across`` (True; step 4),
     ``occlusion_margin`` (1.1), ``max_rounds`` (3), ``relocalise_ratio`` (1.5; step 7),
     ``transfer_error`` (4.0) and ``contradicted_share`` (0.5; step 8, and inside the sides of
     a taken split in every round: ``contradicted_inside``, True); ``pair_rule`` ("used";
@@ -149,6 +157,7 @@ class ConflictScorer:
         contradicted_share: float = 0.5,
         num_threads: int = 1,
         contradicted_inside: bool = True,
+        keep_across: bool = True,
     ):
         if not 0.0 < min_conflict < 1.0:
             raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
@@ -173,6 +182,7 @@ class ConflictScorer:
         self.relocalise_ratio = relocalise_ratio
         self.transfer_error = transfer_error
         self.contradicted_inside = contradicted_inside
+        self.keep_across = keep_across
         self.contradicted_share = contradicted_share
         self.pair_rule = pair_rule
         self.split_measure = split_measure
@@ -290,22 +300,17 @@ class ConflictScorer:
             edges = np.array([(x[1], x[2]) for x in inside], dtype=np.int64).reshape(-1, 2)
             matches = [inliers.get(int(q)) for q in pair_ids]  # per edge, for every step
             used, weight = self.pair_usage(view, edges, matches)
-            taken = self.find_splits(view, edges, weight, np.arange(view.num_images), 0)
+            taken = self.find_splits(view, edges, weight, np.arange(view.num_images), 0, used)
             for split in taken:
-                side = np.zeros(view.num_images, dtype=np.int8)
-                side[split.group], side[split.other] = 1, 2
-                across = side[edges[:, 0]] * side[edges[:, 1]] == 2
-                for k in np.flatnonzero(across):
-                    if self.pair_rule == "used":
-                        value = 1.0 - used[k]
-                    else:
-                        value = 1.0 - split.pair_conflicts.get(int(k), 0.0)
-                    p[int(pair_ids[k])] = min(p[int(pair_ids[k])], float(value))
+                across, values = self.across_scores(view, edges, split, used)
+                for k, value in zip(across.tolist(), values.tolist(), strict=True):
+                    p[int(pair_ids[k])] = min(p[int(pair_ids[k])], value)
                 splits_taken.append(
                     {
                         "images": [len(split.group), len(split.other)],
                         "conflict": round(split.conflict, 3),
-                        "pairs_across": int(across.sum()),
+                        "pairs_across": len(across),
+                        "kept_across": int(np.sum(values >= KEEP_THRESHOLD)),
                     }
                 )
             if taken and self.contradicted_inside and self.transfer_error is not None:
@@ -390,8 +395,22 @@ class ConflictScorer:
             weight[k] = (1.0 / np.maximum(track_length[pa[same]] - 1, 1)).sum()
         return used, weight
 
-    def find_splits(self, view, edges, weight, rows: np.ndarray, depth: int) -> list[Split]:
-        """The taken splits among image ``rows`` (recursive, see step 4)."""
+    def across_scores(self, view: ModelView, edges, split: Split, used) -> tuple:
+        """The edges across ``split`` (indices) and the p each gets (step 5's rule)."""
+        side = np.zeros(view.num_images, dtype=np.int8)
+        side[split.group], side[split.other] = 1, 2
+        across = np.flatnonzero(side[edges[:, 0]] * side[edges[:, 1]] == 2)
+        if self.pair_rule == "used":
+            return across, 1.0 - used[across]
+        conflicts = [split.pair_conflicts.get(int(k), 0.0) for k in across.tolist()]
+        return across, 1.0 - np.asarray(conflicts, dtype=np.float64)
+
+    def find_splits(
+        self, view, edges, weight, rows: np.ndarray, depth: int, used=None
+    ) -> list[Split]:
+        """The taken splits among image ``rows`` (recursive, see step 4). With ``used`` (each
+        edge's share of fused inliers), a split that would keep no pair across it is not one
+        (``keep_across``)."""
         if depth >= self.max_depth or len(rows) < 4:
             return []
         local = np.full(view.num_images, -1, dtype=np.int64)
@@ -404,10 +423,18 @@ class ConflictScorer:
             if side.sum() < 2 or (~side).sum() < 2:
                 continue
             conflict, per_pair = self.split_conflict(view, edges, rows[side], rows[~side])
-            if per_pair and conflict >= self.min_conflict:
-                found.append(
-                    (Split(rows[side], rows[~side], conflict, len(per_pair), per_pair), side)
-                )
+            if not per_pair or conflict < self.min_conflict:
+                continue
+            split = Split(rows[side], rows[~side], conflict, len(per_pair), per_pair)
+            if self.keep_across and used is not None:
+                # A fold leaves true pairs across its split that the folded model could not
+                # explain (they stay, and join the groups again in the next mapping); a cut
+                # through a correctly placed model removes every pair across it, because the
+                # model used every one of them: the next mapping makes two models of one.
+                _, values = self.across_scores(view, edges, split, used)
+                if not np.any(values >= KEEP_THRESHOLD):
+                    continue
+            found.append((split, side))
         if not found:
             return []
         cuts = [conductance(len(rows), sub_edges, sub_weight, side) for _, side in found]
@@ -415,8 +442,8 @@ class ConflictScorer:
         best = found[weakest_near_best(conflicts, cuts, self.conflict_window)][0]
         return [
             best,
-            *self.find_splits(view, edges, weight, best.group, depth + 1),
-            *self.find_splits(view, edges, weight, best.other, depth + 1),
+            *self.find_splits(view, edges, weight, best.group, depth + 1, used),
+            *self.find_splits(view, edges, weight, best.other, depth + 1, used),
         ]
 
     def split_conflict(self, view: ModelView, edges, group, other) -> tuple[float, dict]:
