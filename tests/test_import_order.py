@@ -42,3 +42,18 @@ def test_zlib_loaded_before_pycolmap_is_not_warned():
     run = python("import zlib, pycolmap, xdg_filter")
     assert run.returncode == 0, run.stderr[-2000:]
     assert "RuntimeWarning" not in run.stderr
+
+
+def test_importing_the_package_loads_nothing_heavy_and_its_names_load_on_use():
+    """``import xdg_filter`` stays light (the console script catches a Ctrl-C while the command
+    loads only after it); the public names still resolve, each on first use."""
+    run = python(
+        "import sys, xdg_filter; "
+        "print(sorted(m for m in ('click', 'cv2', 'numpy', 'pycolmap', 'torch') "
+        "if m in sys.modules)); "
+        "from xdg_filter import FilterOptions, filter_database, make_scorer, undo; "
+        "print(filter_database.__module__, 'torch' in sys.modules); "
+        "print(set(xdg_filter.__all__) <= set(dir(xdg_filter)))"
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.split("\n")[:3] == ["[]", "xdg_filter.pipeline False", "True"]

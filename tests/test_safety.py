@@ -397,6 +397,32 @@ def test_a_writer_appearing_during_a_snapshot_read_is_detected(synthetic):
 # -- interrupts ------------------------------------------------------------------------------
 
 
+def test_ctrl_c_while_the_tool_is_still_loading_exits_130_with_one_line(synthetic, scores_file):
+    """A Ctrl-C in the seconds the command takes to load (click, numpy, pycolmap, the
+    scorers) used to print a KeyboardInterrupt traceback from inside an import; it is an
+    interrupt like any other, before anything was read or written."""
+    before = synthetic.database.read_bytes()
+    for command in (
+        [sys.executable, "-m", "xdg_filter"],
+        [str(Path(sys.executable).with_name("xdg-filter"))],  # the console script
+    ):
+        proc = subprocess.Popen(
+            [*command, str(synthetic.database), "--scores", str(scores_file)],
+            env={**os.environ, "XDG_FILTER_PAUSE": "loading:60"},
+            stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        time.sleep(2.0)  # into the pause (python's start and the light package import)
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
+        assert proc.returncode == ExitCode.INTERRUPTED, stderr
+        assert "Traceback" not in stderr
+        assert stderr.strip() == (
+            "xdg-filter: interrupted while starting; nothing was read or written"
+        )
+    assert synthetic.database.read_bytes() == before
+    assert not undo_log_path(synthetic.database).exists()
+
+
 def test_ctrl_c_while_mapping_after_the_edit_says_the_edit_committed(
     synthetic, scores_file, tmp_path
 ):

@@ -1,7 +1,9 @@
 """xdg-filter: remove doppelganger pairs from a COLMAP match graph before mapping.
 
 The public API: :func:`filter_database` (one filter run), :func:`undo`, the scorers
-(:func:`make_scorer`), and ``XDGClassifier`` (the pure-torch network).
+(:func:`make_scorer`), and ``XDGClassifier`` (the pure-torch network). Each loads on first
+use, so ``import xdg_filter`` itself is light (the console script can then catch a Ctrl-C
+while the command is still loading: :mod:`xdg_filter.console`).
 """
 
 from __future__ import annotations
@@ -27,39 +29,35 @@ del _loaded
 
 __version__ = "0.1.0"
 
-from xdg_filter.colmap.edit import RemoveMode  # noqa: E402
-from xdg_filter.pipeline import FilterOptions, undo  # noqa: E402
-from xdg_filter.pipeline import run as filter_database  # noqa: E402
-from xdg_filter.scorers import (  # noqa: E402
-    FileScorer,
-    PairScores,
-    Scorer,
-    ScorerOptions,
-    ScoringInputs,
-    make_scorer,
-)
+# public name -> (module, attribute); imported on first use (PEP 562)
+_PUBLIC = {
+    "XDGClassifier": ("xdg_filter.model.xdg", "XDGClassifier"),  # pulls in torch (1.5 s)
+    "FilterOptions": ("xdg_filter.pipeline", "FilterOptions"),
+    "RemoveMode": ("xdg_filter.colmap.edit", "RemoveMode"),
+    "filter_database": ("xdg_filter.pipeline", "run"),
+    "undo": ("xdg_filter.pipeline", "undo"),
+    "FileScorer": ("xdg_filter.scorers", "FileScorer"),
+    "PairScores": ("xdg_filter.scorers", "PairScores"),
+    "Scorer": ("xdg_filter.scorers", "Scorer"),
+    "ScorerOptions": ("xdg_filter.scorers", "ScorerOptions"),
+    "ScoringInputs": ("xdg_filter.scorers", "ScoringInputs"),
+    "make_scorer": ("xdg_filter.scorers", "make_scorer"),
+}
 
 
 def __getattr__(name: str):
-    # XDGClassifier pulls in torch (1.5 s); import it only when asked for.
-    if name == "XDGClassifier":
-        from xdg_filter.model.xdg import XDGClassifier
+    if name not in _PUBLIC:
+        raise AttributeError(f"module 'xdg_filter' has no attribute {name!r}")
+    import importlib
 
-        return XDGClassifier
-    raise AttributeError(f"module 'xdg_filter' has no attribute {name!r}")
+    module, attribute = _PUBLIC[name]
+    value = getattr(importlib.import_module(module), attribute)
+    globals()[name] = value  # the next lookup is a plain attribute
+    return value
 
 
-__all__ = [
-    "XDGClassifier",
-    "FilterOptions",
-    "RemoveMode",
-    "filter_database",
-    "undo",
-    "FileScorer",
-    "PairScores",
-    "Scorer",
-    "ScorerOptions",
-    "ScoringInputs",
-    "make_scorer",
-    "__version__",
-]
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_PUBLIC])
+
+
+__all__ = [*_PUBLIC, "__version__"]

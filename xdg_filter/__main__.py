@@ -1,5 +1,5 @@
 """``python -m xdg_filter`` (also what torchrun launches)."""
 
-from xdg_filter.cli import run_cli
+from xdg_filter.console import main
 
-run_cli()
+main()
