@@ -423,6 +423,67 @@ def test_ctrl_c_while_the_tool_is_still_loading_exits_130_with_one_line(syntheti
     assert not undo_log_path(synthetic.database).exists()
 
 
+def conflict_run(database, images, tmp_path, pause: str | None) -> subprocess.Popen:
+    """``xdg-filter DATABASE --scorer conflict`` in a child whose temporary folder is ours."""
+    scratch = tmp_path / "tmp"
+    scratch.mkdir(exist_ok=True)
+    env = {**os.environ, "TMPDIR": str(scratch)}
+    if pause:
+        env["XDG_FILTER_PAUSE"] = pause
+    return subprocess.Popen(
+        [sys.executable, "-m", "xdg_filter", str(database), "--images", str(images),
+         "--scorer", "conflict"],
+        env=env, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+
+def wait_for(condition, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "the run never got there"
+        time.sleep(0.1)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_an_interrupt_after_the_conflict_scorer_edited_its_private_copy_says_unchanged(
+    scene_copy, demo_scene, tmp_path, sig
+):
+    """The conflict scorer tombstones pairs in a private copy between its mappings, with the
+    filter's own edit. An interrupt there said "interrupted after the edit committed" with an
+    undo command naming the deleted copy; the user's database was never touched. SIGTERM
+    (kill, timeout) also dumped a C++ stack trace and left the copy in the temporary folder."""
+    before = scene_copy.read_bytes()
+    proc = conflict_run(scene_copy, demo_scene.image_path, tmp_path, "conflict-next-round:60")
+    copies = lambda: list((tmp_path / "tmp").glob("xdg-conflict-*/database.db"))  # noqa: E731
+    wait_for(lambda: any(undo_log_path(c).exists() for c in copies()) or proc.poll() is not None)
+    time.sleep(1.0)  # past the copy's commit, into the pause
+    proc.send_signal(sig)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == ExitCode.INTERRUPTED, stderr
+    assert "interrupted before the edit: the database is unchanged" in stderr
+    assert "committed" not in stderr and "--undo" not in stderr
+    assert "Traceback" not in stderr and "SIGTERM" not in stderr
+    assert scene_copy.read_bytes() == before
+    assert not undo_log_path(scene_copy).exists()
+    assert list((tmp_path / "tmp").iterdir()) == []  # the private copies are gone
+
+
+def test_sigterm_while_the_conflict_scorer_maps_stops_cleanly(scene_copy, demo_scene, tmp_path):
+    """SIGTERM while pycolmap's mapper works (in C++): the run stops at the mapper's next
+    check, says the database is unchanged, and removes its private copies; no stack dump."""
+    before = scene_copy.read_bytes()
+    proc = conflict_run(scene_copy, demo_scene.image_path, tmp_path, None)
+    wait_for(lambda: list((tmp_path / "tmp").glob("xdg-conflict-*/s0")) or proc.poll() is not None)
+    time.sleep(0.3)  # into the first mapping (a few seconds on 2 cores)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == ExitCode.INTERRUPTED, stderr
+    assert "the database is unchanged" in stderr
+    assert "Traceback" not in stderr and "SIGTERM" not in stderr and "@ " not in stderr
+    assert scene_copy.read_bytes() == before
+    assert list((tmp_path / "tmp").iterdir()) == []
+
+
 def test_ctrl_c_while_mapping_after_the_edit_says_the_edit_committed(
     synthetic, scores_file, tmp_path
 ):

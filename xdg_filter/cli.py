@@ -92,8 +92,15 @@ def run_cli() -> None:
     Ctrl-C cannot turn into a failure. Once the command has decided its exit status, an
     interrupt during interpreter shutdown printed a traceback from torch's finalisers, or
     ended the process by SIGINT after a run that had succeeded; now it exits at once with the
-    status decided (the output flushed first)."""
+    status decided (the output flushed first).
+
+    SIGTERM (``kill``, ``timeout``, a scheduler cancelling the job) is handled as a Ctrl-C:
+    pycolmap's logging library dumped a C++ stack trace for it and left the scorer's private
+    copies behind in the temporary folder; now the run stops at the next check (pycolmap's
+    mapper checks while it works), cleans up, and says exactly what had committed (exit 130).
+    """
     status = 1
+    signal.signal(signal.SIGTERM, _terminated)  # after pycolmap's import, which set its own
     try:
         main()
         status = 0
@@ -109,6 +116,10 @@ def run_cli() -> None:
             os._exit(status)
 
         signal.signal(signal.SIGINT, exit_now)
+
+
+def _terminated(signum, frame) -> None:
+    raise KeyboardInterrupt  # the interrupt paths say what had committed and clean up
 
 
 @click.group(cls=FilterGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -314,7 +325,7 @@ def filter_command(database, **kw) -> None:
     except KeyboardInterrupt:
         # run() says what the edit did once it has begun; a bare Ctrl-C comes from before it,
         # or after a commit this process made (printing the summary, say): it says which.
-        last = committed_here(mark)
+        last = committed_here(mark, database)
         fail(
             Interrupted(
                 last.interrupted()

@@ -167,7 +167,7 @@ def write_html_report(report: Report, images: Path | None, folder: Path) -> None
 def interrupted_message(options: FilterOptions, edit: EditResult | None, mark: int = 0) -> str:
     if edit is not None:
         return str(interrupted_edit(options.database, edit))
-    if (last := committed_here(mark)) is not None:  # committed, not yet handed back here
+    if (last := committed_here(mark, options.database)) is not None:  # not yet handed back
         return last.interrupted()
     if options.dry_run:
         return "interrupted: a dry run, nothing was changed"

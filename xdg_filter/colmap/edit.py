@@ -17,6 +17,7 @@ exactly what was committed.
 
 from __future__ import annotations
 
+import os
 import sqlite3
 import time
 from collections.abc import Sequence
@@ -92,9 +93,23 @@ def commit_mark() -> int:
     return len(_COMMITTED)
 
 
-def committed_here(since: int = 0) -> Committed | None:
-    """The last change this process committed since ``since`` (a :func:`commit_mark`)."""
-    return _COMMITTED[-1] if len(_COMMITTED) > since else None
+def committed_here(since: int = 0, database: Path | None = None) -> Committed | None:
+    """The last change this process committed since ``since`` (a :func:`commit_mark`), to
+    ``database`` when given: the conflict scorer edits private copies of the database in the
+    same process, and a Ctrl-C after one of those must not report an edit of the user's file
+    (with an undo command that names a deleted temporary copy)."""
+    for change in reversed(_COMMITTED[since:]):
+        if database is None or same_file(change.database, Path(database)):
+            return change
+    return None
+
+
+def same_file(a: Path, b: Path) -> bool:
+    """Whether two paths name one file (a hard link or a symlink too); by path once gone."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.abspath(a) == os.path.abspath(b)
 
 
 def _record(kind: str, database: Path, run_id: int, pairs: int) -> None:

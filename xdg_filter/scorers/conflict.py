@@ -97,6 +97,7 @@ import numpy as np
 
 from xdg_filter.colmap.database import ColmapDatabase
 from xdg_filter.errors import MappingError
+from xdg_filter.faults import pause_point
 from xdg_filter.scorers.base import PairScores, ScoringInputs
 from xdg_filter.scorers.consistency import transferred_shares
 from xdg_filter.scorers.model_view import ModelView, cell_index
@@ -268,6 +269,7 @@ class ConflictScorer:
                 if not newly:
                     break
                 set_aside(copy, newly)
+                pause_point("conflict-next-round")  # a test interrupts here: a copy edited
         if self.transfer_error is not None:
             # Step 8: the last mapping is the scorer's best view of the scene; a pair most of
             # whose inliers it contradicts goes (p = the share it explains).
