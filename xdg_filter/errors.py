@@ -36,7 +36,7 @@ class ExitCode(IntEnum):
     EVALUATION = 13, "evaluation input that cannot be used (evaluate commands)"
     DATABASE_CHANGED = 14, "another process changed the database meanwhile; nothing edited"
     OUTPUT = 15, "an output could not be written (disk full?); the database was not edited"
-    INTERRUPTED = 130, "interrupted (Ctrl-C); the message says whether the edit had committed"
+    INTERRUPTED = 130, "interrupted (Ctrl-C, SIGTERM); the message says whether the edit committed"
 
 
 def exit_code_table(markdown: bool = False) -> str:
