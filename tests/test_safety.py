@@ -423,6 +423,23 @@ def test_ctrl_c_while_the_tool_is_still_loading_exits_130_with_one_line(syntheti
     assert not undo_log_path(synthetic.database).exists()
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_an_interrupted_demo_exits_130_not_click_s_abort(tmp_path, sig):
+    """The commands besides the filter (here the demo, while it renders) let click turn an
+    interrupt into "Aborted!" and exit 1, the code of a crash."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "xdg_filter", "demo", "--folder", str(tmp_path / "demo")],
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    first = proc.stderr.readline()  # the demo has started: it renders for seconds now
+    assert "rendering" in first, first
+    time.sleep(0.5)
+    proc.send_signal(sig)
+    _, rest = proc.communicate(timeout=120)
+    assert proc.returncode == ExitCode.INTERRUPTED, first + rest
+    assert rest.strip() == "xdg-filter: error: interrupted"
+
+
 def conflict_run(database, images, tmp_path, pause: str | None) -> subprocess.Popen:
     """``xdg-filter DATABASE --scorer conflict`` in a child whose temporary folder is ours."""
     scratch = tmp_path / "tmp"

@@ -86,6 +86,14 @@ class FilterGroup(click.Group):
     def format_help(self, ctx, formatter):
         self.commands["filter"].format_help(ctx, formatter)
 
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt:
+            # The filter says what an interrupt left itself; the other commands (demo,
+            # evaluate, train, report, weights) got click's "Aborted!" and exit 1.
+            fail(Interrupted("interrupted"))
+
 
 def run_cli() -> None:
     """The console script (and ``python -m xdg_filter``): the command, then an exit that a
