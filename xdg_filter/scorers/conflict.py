@@ -407,12 +407,9 @@ class ConflictScorer:
         conflicts = [split.pair_conflicts.get(int(k), 0.0) for k in across.tolist()]
         return across, 1.0 - np.asarray(conflicts, dtype=np.float64)
 
-    def find_splits(
-        self, view, edges, weight, rows: np.ndarray, depth: int, used=None
-    ) -> list[Split]:
-        """The taken splits among image ``rows`` (recursive, see step 4). With ``used`` (each
-        edge's share of fused inliers), a split that would keep no pair across it is not one
-        (``keep_across``)."""
+    def find_splits(self, view, edges, weight, rows: np.ndarray, depth: int, used) -> list[Split]:
+        """The taken splits among image ``rows`` (recursive, see step 4). ``used``: each edge's
+        share of fused inliers, for the p of the pairs across a split (``keep_across``)."""
         if depth >= self.max_depth or len(rows) < 4:
             return []
         local = np.full(view.num_images, -1, dtype=np.int64)
@@ -428,7 +425,7 @@ class ConflictScorer:
             if not per_pair or conflict < self.min_conflict:
                 continue
             split = Split(rows[side], rows[~side], conflict, len(per_pair), per_pair)
-            if self.keep_across and used is not None:
+            if self.keep_across:
                 # A fold leaves true pairs across its split that the folded model could not
                 # explain (they stay, and join the groups again in the next mapping); a cut
                 # through a correctly placed model removes every pair across it, because the
