@@ -16,18 +16,29 @@ import shutil
 import time
 from pathlib import Path
 
-from xdg_filter.demo.build import build_demo, neutralise_pairs, run_mapping, write_known_scores
+from xdg_filter.demo.build import (
+    build_demo,
+    folder_problem,
+    neutralise_pairs,
+    run_mapping,
+    write_known_scores,
+)
 from xdg_filter.demo.fold import fold_report
 from xdg_filter.demo.scene import SceneOptions
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("folder", type=Path, help="where to build the scene (must not hold one)")
+    parser.add_argument(
+        "folder", type=Path, help="where to build the scene (a new or empty folder)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="texture and camera-jitter seed")
     parser.add_argument("--map", action="store_true", help="also run incremental mapping twice")
     args = parser.parse_args()
 
+    problem = folder_problem(args.folder)
+    if problem:
+        parser.error(problem)
     demo = build_demo(args.folder, SceneOptions(seed=args.seed))
     write_known_scores(demo, args.folder / "known_scores.tsv")
     copies = [image.copy or "-" for image in demo.images.values()]

@@ -437,7 +437,39 @@ def test_an_interrupted_demo_exits_130_not_click_s_abort(tmp_path, sig):
     proc.send_signal(sig)
     _, rest = proc.communicate(timeout=120)
     assert proc.returncode == ExitCode.INTERRUPTED, first + rest
-    assert rest.strip() == "xdg-filter: error: interrupted"
+    assert rest.strip() == (
+        f"xdg-filter: error: interrupted; {tmp_path / 'demo'} holds a partial demo: remove it "
+        "before building the demo there again"
+    )
+    # Run again into the same folder, as a user would: refused before anything is written,
+    # not a FileExistsError traceback (exit 1) once the renderer reached the database.
+    again = subprocess.run(
+        [sys.executable, "-m", "xdg_filter", "demo", "--folder", str(tmp_path / "demo")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert again.returncode == ExitCode.USAGE, again.stderr
+    assert "is not empty" in again.stderr and "Traceback" not in again.stderr
+
+
+def test_the_demo_builds_only_into_a_new_or_empty_folder(tmp_path):
+    """The demo writes images/, database.db, sparse/ and report/ into --folder: a folder with
+    anything in it (a previous demo, a user's photos) or a file there is refused before any
+    rendering, and left as it was; a new or empty folder is fine (checked by the demo tests)."""
+    photos = tmp_path / "photos"
+    (photos / "images").mkdir(parents=True)
+    (photos / "images" / "street_00.png").write_bytes(b"my own photo")
+    (tmp_path / "file").write_text("precious")
+    for folder, why in ((photos, "is not empty (images)"), (tmp_path / "file", "not a folder")):
+        before = sorted(str(p) for p in tmp_path.rglob("*"))
+        result = subprocess.run(
+            [sys.executable, "-m", "xdg_filter", "demo", "--folder", str(folder)],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert result.returncode == ExitCode.USAGE, result.stderr
+        assert why in result.stderr and "Traceback" not in result.stderr
+        assert sorted(str(p) for p in tmp_path.rglob("*")) == before
+    assert (photos / "images" / "street_00.png").read_bytes() == b"my own photo"
+    assert (tmp_path / "file").read_text() == "precious"
 
 
 def conflict_run(database, images, tmp_path, pause: str | None) -> subprocess.Popen:

@@ -9,14 +9,15 @@ from pathlib import Path
 import click
 
 from xdg_filter.cli_common import fail
-from xdg_filter.errors import XdgFilterError
+from xdg_filter.errors import Interrupted, XdgFilterError
 
 
 @click.command("demo")
 @click.option(
     "--folder",
     type=click.Path(path_type=Path),
-    help="Build the scene here and keep it (default: a temporary folder, removed afterwards).",
+    help="Build the scene here and keep it: a new or empty folder (default: a temporary folder, "
+    "removed afterwards).",
 )
 @click.option(
     "--seed", type=int, default=0, show_default=True, help="Scene seed (textures, camera jitter)."
@@ -54,9 +55,12 @@ def demo_command(folder, seed, scene_name, known_answer, report_dir, as_json, qu
     """
     import tempfile
 
+    from xdg_filter.demo.build import folder_problem
     from xdg_filter.demo.run import run_demo
 
     say = (lambda m: None) if quiet else (lambda m: click.echo(f"xdg-filter: {m}", err=True))
+    if folder is not None and (problem := folder_problem(folder)):
+        raise click.UsageError(problem)
     if report_dir is None and folder is not None:
         report_dir = folder / "report"
     with tempfile.TemporaryDirectory(prefix="xdg-filter-demo-") as scratch:
@@ -79,6 +83,13 @@ def demo_command(folder, seed, scene_name, known_answer, report_dir, as_json, qu
             )
         except XdgFilterError as err:
             fail(err)
+        except KeyboardInterrupt:
+            left = (
+                f"{folder} holds a partial demo: remove it before building the demo there again"
+                if folder is not None
+                else "the temporary demo folder was removed"
+            )
+            fail(Interrupted(f"interrupted; {left}"))
         if not quiet:
             click.echo(result.report.summary(), err=True)
         indent = "\n" + " " * 22

@@ -10,12 +10,14 @@ import pytest
 
 from xdg_filter.demo.build import (
     DemoScene,
+    build_demo,
     neutralise_pairs,
     run_mapping,
     write_known_scores,
 )
 from xdg_filter.demo.fold import FoldReport, ModelFold, fold_report, similarity_from_poses
 from xdg_filter.demo.scene import SceneOptions, make_scene
+from xdg_filter.errors import UsageError
 
 
 def _map_copy(demo: DemoScene, folder, neutralised: list[int]) -> FoldReport:
@@ -112,6 +114,15 @@ def test_the_verdict_tells_a_repair_from_a_fold_taken_apart():
 
 
 @pytest.mark.slow
+def test_build_demo_refuses_a_folder_with_anything_in_it(tmp_path):
+    """The library call refuses as the command does (a second demo into the first one's folder
+    raised FileExistsError), before it writes anything."""
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(UsageError, match="is not empty"):
+        build_demo(tmp_path)
+    assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
+
+
 def test_images_of_both_copies_are_rendered(demo_scene):
     copies = [image.copy for image in demo_scene.images.values()]
     assert copies.count("A") >= 8 and copies.count("B") >= 8

@@ -22,6 +22,7 @@ import pycolmap
 
 from xdg_filter.demo.objects import ObjectSceneOptions, make_object_scene
 from xdg_filter.demo.scene import COPY_NAMES, Scene, SceneOptions, make_scene
+from xdg_filter.errors import OutputError, UsageError
 
 # A keypoint pair is one 3D point when the ray-cast points are closer than this (world
 # units). Keypoint noise is ~0.01 units here; a doppelganger match is copy_offset (6) off.
@@ -204,9 +205,13 @@ def build_demo(
     """
     folder = Path(folder)
     database_path, image_path = folder / "database.db", folder / "images"
-    if database_path.exists():
-        raise FileExistsError(f"{database_path} exists: build the demo into an empty folder")
-    folder.mkdir(parents=True, exist_ok=True)
+    problem = folder_problem(folder)
+    if problem:
+        raise UsageError(problem)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputError(f"{folder}: cannot create the demo folder ({err.strerror})") from None
     timings: dict[str, float] = {}
     start = time.perf_counter()
     if isinstance(options, ObjectSceneOptions):
@@ -224,6 +229,31 @@ def build_demo(
     return DemoScene(
         database_path, image_path, images, pairs, translation, scene.options, timings, rotation
     )
+
+
+def folder_problem(folder: Path) -> str | None:
+    """Why the demo cannot be built in ``folder``, or None: it must be new or an empty folder.
+
+    The demo writes ``images/``, ``database.db``, ``sparse/`` and ``report/`` there; a folder
+    holding anything else may be precious (a user's photos, a previous demo), and a second
+    demo into the first one's folder raised FileExistsError with a traceback.
+    """
+    if not folder.exists() and not folder.is_symlink():
+        return None
+    if not folder.is_dir():
+        return f"{folder} exists and is not a folder: the demo builds into a new or empty folder"
+    try:
+        entries = sorted(entry.name for entry in folder.iterdir())
+    except OSError as err:
+        return f"{folder}: cannot list the folder ({err.strerror})"
+    if entries:
+        shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
+        return (
+            f"{folder} is not empty ({shown}): the demo builds into a new or empty folder "
+            "(it writes images/, database.db, sparse/ and report/ there); remove it or choose "
+            "another"
+        )
+    return None
 
 
 def neutralise_pairs(database_path: str | Path, pair_ids: list[int]) -> None:
