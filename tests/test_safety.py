@@ -397,10 +397,15 @@ def test_a_writer_appearing_during_a_snapshot_read_is_detected(synthetic):
 # -- interrupts ------------------------------------------------------------------------------
 
 
-def test_ctrl_c_while_the_tool_is_still_loading_exits_130_with_one_line(synthetic, scores_file):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_an_interrupt_while_the_tool_is_still_loading_exits_130_with_one_line(
+    synthetic, scores_file, sig
+):
     """A Ctrl-C in the seconds the command takes to load (click, numpy, pycolmap, the
-    scorers) used to print a KeyboardInterrupt traceback from inside an import; it is an
-    interrupt like any other, before anything was read or written."""
+    scorers) used to print a KeyboardInterrupt traceback from inside an import, and a SIGTERM
+    killed the process by the signal (or dumped a C++ stack once pycolmap had loaded); both
+    are an interrupt like any other, before anything was read or written. (SIGTERM is held
+    until loading ends, so it waits out the pause: a short one.)"""
     before = synthetic.database.read_bytes()
     for command in (
         [sys.executable, "-m", "xdg_filter"],
@@ -408,11 +413,11 @@ def test_ctrl_c_while_the_tool_is_still_loading_exits_130_with_one_line(syntheti
     ):
         proc = subprocess.Popen(
             [*command, str(synthetic.database), "--scores", str(scores_file)],
-            env={**os.environ, "XDG_FILTER_PAUSE": "loading:60"},
+            env={**os.environ, "XDG_FILTER_PAUSE": f"loading:{60 if sig == signal.SIGINT else 5}"},
             stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         time.sleep(2.0)  # into the pause (python's start and the light package import)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         _, stderr = proc.communicate(timeout=60)
         assert proc.returncode == ExitCode.INTERRUPTED, stderr
         assert "Traceback" not in stderr

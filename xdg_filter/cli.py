@@ -108,7 +108,7 @@ def run_cli() -> None:
     mapper checks while it works), cleans up, and says exactly what had committed (exit 130).
     """
     status = 1
-    signal.signal(signal.SIGTERM, _terminated)  # after pycolmap's import, which set its own
+    terminate_as_interrupt()
     try:
         main()
         status = 0
@@ -124,6 +124,12 @@ def run_cli() -> None:
             os._exit(status)
 
         signal.signal(signal.SIGINT, exit_now)
+
+
+def terminate_as_interrupt() -> None:
+    """SIGTERM raises KeyboardInterrupt from now on (after pycolmap's import, which installs
+    its logging library's handler at the C level)."""
+    signal.signal(signal.SIGTERM, _terminated)
 
 
 def _terminated(signum, frame) -> None:
