@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import cv2
+import numpy as np
 import pytest
 from helpers.clirun import xdg, xdg_json
 from helpers.synthetic import file_hash
@@ -72,6 +76,21 @@ def test_evaluate_pairs_reports_the_table1_metrics(synthetic, scores_file, tmp_p
     assert (tmp_path / "pr.png").exists()
 
 
+def test_a_plot_path_without_an_image_extension_is_refused_and_nothing_is_overwritten(
+    synthetic, scores_file, tmp_path
+):
+    """OpenCV raised cv2.error (a traceback) for a --plot name it has no encoder for; such a
+    name (the labels file itself, a folder, a name without extension) is refused with exit 13
+    before anything is written over it."""
+    labels = labels_file(synthetic, scores_file, tmp_path / "labels.txt")
+    kept = labels.read_bytes()
+    for target in (labels, tmp_path, tmp_path / "pr"):
+        result = xdg("evaluate", "pairs", labels, "--scores", scores_file, "--plot", target)
+        assert result.exit_code == ExitCode.EVALUATION, result.stderr
+        assert "could not write the picture" in result.stderr
+    assert labels.read_bytes() == kept and not (tmp_path / "pr").exists()
+
+
 def test_evaluate_pairs_scores_a_database_with_a_scorer_and_times_it(
     synthetic, scores_file, tmp_path
 ):
@@ -104,3 +123,71 @@ def test_evaluate_model_against_itself_is_perfect(synthetic, scores_file, tmp_pa
 def test_evaluate_model_with_a_missing_folder_is_an_error(tmp_path):
     result = xdg("evaluate", "model", "--gt", tmp_path / "none", "--model", tmp_path / "none2")
     assert result.exit_code != 0 and "Traceback" not in result.stderr
+
+
+SCORES_TSV = "image1\timage2\tp_match\tinliers\tpair_id\na.jpg\tb.jpg\t0.9\t50\t1\n"
+
+
+def evaluate_labels(labels, tmp_path, *options):
+    scores = tmp_path / "scores.tsv"
+    scores.write_text(SCORES_TSV, encoding="utf-8")
+    return xdg("evaluate", "pairs", labels, "--scores", scores, *options)
+
+
+def assert_evaluation_error(result, message):
+    assert result.exit_code == ExitCode.EVALUATION, result.output
+    assert message in result.stderr and "Traceback" not in result.stderr
+
+
+def test_evaluate_pairs_with_labels_that_are_not_utf8_text_says_so(tmp_path):
+    labels = tmp_path / "labels.txt"
+    labels.write_bytes(b"a.jpg b.jpg 1\n\xff\xfe\x80\x81 garbage\n")
+    assert_evaluation_error(evaluate_labels(labels, tmp_path), "labels.txt: not UTF-8 text")
+
+
+@pytest.mark.skipif(not Path("/proc/self/mem").is_file(), reason="needs Linux /proc")
+def test_evaluate_pairs_with_labels_that_cannot_be_read_says_so(tmp_path):
+    # /proc/self/mem is a regular file whose first page is unmapped: reading it fails with EIO.
+    result = evaluate_labels("/proc/self/mem", tmp_path)
+    assert_evaluation_error(result, "/proc/self/mem: cannot read")
+
+
+@pytest.mark.parametrize("kind", ["folder", "device", "fifo"])
+def test_evaluate_pairs_with_labels_that_are_not_a_regular_file_says_so_without_reading(
+    tmp_path, kind
+):
+    labels = {"folder": tmp_path, "device": Path(os.devnull), "fifo": tmp_path / "fifo"}[kind]
+    if kind == "fifo":
+        os.mkfifo(labels)  # opening it to read would block until a writer comes
+    result = evaluate_labels(labels, tmp_path)
+    assert_evaluation_error(result, f"labelled pair file {labels} is not a regular file")
+
+
+@pytest.mark.parametrize("kind", ["empty", "npz"])
+def test_evaluate_pairs_with_an_npy_that_is_no_npy_array_says_so(tmp_path, kind):
+    labels = tmp_path / "labels.npy"
+    if kind == "empty":
+        labels.write_bytes(b"")
+        message = "labels.npy: not a readable .npy file"
+    else:
+        with open(labels, "wb") as file:  # np.savez would append .npz to the name
+            np.savez(file, pairs=np.array([["a.jpg", "b.jpg", "1"]]))
+        message = "labels.npy: a .npz archive (arrays: pairs), not a .npy array"
+    assert_evaluation_error(evaluate_labels(labels, tmp_path), message)
+
+
+def test_evaluate_pairs_with_an_npy_name_that_is_not_utf8_says_so(tmp_path):
+    labels = tmp_path / "labels.npy"
+    np.save(labels, np.array([[b"\xff.jpg", b"b.jpg", b"1"]]))
+    result = evaluate_labels(labels, tmp_path)
+    assert_evaluation_error(result, r"labels.npy:row 0: image name b'\xff.jpg' is not UTF-8 text")
+
+
+@pytest.mark.parametrize("value", ["nan", "-nan", "NaN"])
+def test_evaluate_pairs_refuses_a_threshold_that_is_not_a_number(tmp_path, value):
+    labels = tmp_path / "labels.txt"
+    labels.write_text("a.jpg b.jpg 1\n", encoding="utf-8")
+    result = evaluate_labels(labels, tmp_path, "--threshold", value)
+    assert result.exit_code == ExitCode.USAGE
+    assert "Invalid value for '--threshold'" in result.stderr and repr(value) in result.stderr
+    assert "Traceback" not in result.stderr

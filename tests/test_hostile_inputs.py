@@ -237,3 +237,58 @@ def test_odd_output_paths_never_overwrite_the_database_or_the_undo_log(base, opt
         assert sqlite3.connect(space.database).execute("SELECT count(*) FROM images").fetchone()
     finally:
         space.close()
+
+
+# -- arguments and paths found by a hostile sweep of the commands -----------------------------
+
+
+def test_an_empty_or_non_utf8_database_argument_is_refused_before_anything_is_opened(base):
+    """``xdg-filter ""`` named the current folder and ended in a ValueError traceback; a name
+    that is not UTF-8 opened, then SQLite's ATTACH of the undo log (and pycolmap) refused it
+    with a UnicodeEncodeError traceback."""
+    space = Workspace(base)
+    odd = space.folder / "x\udcff.db"  # the byte 0xff, as Python holds it from the shell
+    shutil.copy(space.database, odd)
+    before = digest(odd)
+    for database, why in (("", "an empty path"), (odd, "is not valid UTF-8")):
+        for command in (
+            [database, "--scores", base[1], "--dry-run"],
+            ["report", database, "--out", space.folder / "report"],
+        ):
+            code, stderr = run_cli(*command)
+            assert code == ExitCode.USAGE and why in stderr, stderr
+    assert digest(odd) == before
+    assert sorted(p.name for p in space.folder.iterdir()) == ["database.db", odd.name]
+
+
+@pytest.mark.parametrize(
+    "option", [["-t", "nan"], ["-t", "inf"], ["--min-inliers", "99999999999999999999"]]
+)
+def test_a_threshold_that_is_not_a_number_or_a_count_past_sqlite_is_a_usage_error(base, option):
+    """NaN passed click's range (every comparison with it is false) and failed later with a
+    traceback; a --min-inliers past SQLite's integers raised OverflowError at the query."""
+    space = Workspace(base)
+    before = digest(space.database)
+    code, stderr = run_cli(space.database, "--scores", base[1], *option)
+    assert code == ExitCode.USAGE, stderr
+    assert digest(space.database) == before and not undo_log_path(space.database).exists()
+
+
+def test_a_report_folder_that_cannot_be_created_is_an_output_error(base):
+    """``xdg-filter report DB --out FILE/sub`` (or under /proc) raised NotADirectoryError from
+    the report's mkdir: an output that cannot be written (exit 15), the database untouched."""
+    space = Workspace(base)
+    (space.folder / "file").write_text("a file")
+    before = digest(space.database)
+    code, stderr = run_cli("report", space.database, "--out", space.folder / "file" / "sub")
+    assert code == ExitCode.OUTPUT and "cannot write the report" in stderr, stderr
+    assert digest(space.database) == before
+
+
+def test_a_shard_count_past_a_million_is_a_usage_error():
+    from xdg_filter.errors import UsageError
+    from xdg_filter.scorers.shard import MAX_SHARDS, ShardSpec
+
+    assert ShardSpec.parse(f"1/{MAX_SHARDS}").count == MAX_SHARDS
+    with pytest.raises(UsageError, match="at most"):
+        ShardSpec.parse("1/99999999999999999999")  # int64 overflow in the block arithmetic

@@ -475,6 +475,11 @@ def test_the_demo_builds_only_into_a_new_or_empty_folder(tmp_path):
         assert sorted(str(p) for p in tmp_path.rglob("*")) == before
     assert (photos / "images" / "street_00.png").read_bytes() == b"my own photo"
     assert (tmp_path / "file").read_text() == "precious"
+    # A seed numpy cannot take failed after the folder was made (a ValueError traceback).
+    demo = [sys.executable, "-m", "xdg_filter", "demo", "--folder", str(tmp_path / "n")]
+    result = subprocess.run([*demo, "--seed", "-1"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == ExitCode.USAGE and "--seed" in result.stderr, result.stderr
+    assert not (tmp_path / "n").exists()
 
 
 def conflict_run(database, images, tmp_path, pause: str | None) -> subprocess.Popen:

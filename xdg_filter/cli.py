@@ -18,6 +18,7 @@ from xdg_filter.cli_evaluate import evaluate
 from xdg_filter.cli_extras import demo_command, weights_command
 from xdg_filter.cli_options import (
     PATH,
+    DatabasePath,
     fill,
     images_option,
     json_option,
@@ -143,7 +144,7 @@ def main() -> None:
 
 
 @main.command("filter", help=FILTER_HELP, context_settings={"max_content_width": 100})
-@click.argument("database", type=PATH)
+@click.argument("database", type=DatabasePath())
 @images_option()
 @scorer_option()
 @click.option(

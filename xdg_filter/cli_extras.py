@@ -20,7 +20,11 @@ from xdg_filter.errors import Interrupted, XdgFilterError
     "removed afterwards).",
 )
 @click.option(
-    "--seed", type=int, default=0, show_default=True, help="Scene seed (textures, camera jitter)."
+    "--seed",
+    type=click.IntRange(0, 2**32 - 1),
+    default=0,
+    show_default=True,
+    help="Scene seed (textures, camera jitter).",
 )
 @click.option(
     "--scene",

@@ -8,6 +8,7 @@ hand copy. Each factory takes overrides (a command-specific help text, another d
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import click
@@ -21,6 +22,48 @@ from xdg_filter.defaults import (
 from xdg_filter.scorers import SCORER_NAMES
 
 PATH = click.Path(path_type=Path)
+SQLITE_MAX_INTEGER = 2**63 - 1  # a larger --min-inliers cannot be an SQL parameter
+
+
+class DatabasePath(click.Path):
+    """A COLMAP database argument: a path SQLite and pycolmap can take.
+
+    An empty argument (``""``, a shell variable left unset) named the current folder, and its
+    side files had no name: a ValueError traceback. A name that is not valid UTF-8 opened, but
+    SQLite's ATTACH of the undo log and pycolmap take UTF-8 text only: a UnicodeEncodeError
+    traceback mid-run (the database untouched).
+    """
+
+    name = "database"
+
+    def __init__(self):
+        super().__init__(path_type=Path)
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, str) and not value.strip():
+            self.fail("an empty path: name the COLMAP database file", param, ctx)
+        path = super().convert(value, param, ctx)
+        try:
+            str(path).encode("utf-8")
+        except UnicodeEncodeError:
+            self.fail(
+                f"{str(path).encode('utf-8', 'surrogateescape')!r} is not valid UTF-8: SQLite "
+                "and pycolmap take UTF-8 file names only; rename the file or its folder",
+                param,
+                ctx,
+            )
+        return path
+
+
+class FiniteFloatRange(click.FloatRange):
+    """A FloatRange that refuses NaN (every comparison with NaN is false, so a range lets it
+    through: ``--threshold nan`` reached the run and ended in a traceback)."""
+
+    def convert(self, value, param, ctx):
+        number = super().convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a number in the range", param, ctx)
+        return number
 
 
 def shared(*declarations, **attributes):
@@ -49,14 +92,14 @@ scorer_option = shared(
 threshold_option = shared(
     "--threshold",
     "-t",
-    type=click.FloatRange(0, 1),
+    type=FiniteFloatRange(0, 1),
     default=DEFAULT_THRESHOLD,
     show_default=True,
     help="Remove a pair iff p(match) < THRESHOLD. Higher removes more.",
 )
 min_inliers_option = shared(
     "--min-inliers",
-    type=click.IntRange(1),
+    type=click.IntRange(1, SQLITE_MAX_INTEGER),
     default=DEFAULT_MIN_INLIERS,
     show_default=True,
     help="Pairs with fewer verified inliers are counted, left untouched and never scored (the mapper's min_num_matches).",

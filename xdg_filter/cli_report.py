@@ -7,7 +7,8 @@ from pathlib import Path
 import click
 
 from xdg_filter.cli_common import fail
-from xdg_filter.errors import XdgFilterError
+from xdg_filter.cli_options import DatabasePath
+from xdg_filter.errors import OutputError, XdgFilterError
 
 REPORT_HELP = """Rebuild the HTML report of the latest filter run on DATABASE, without scoring.
 
@@ -24,7 +25,7 @@ or empty folder, or an earlier report.
 
 
 @click.command("report", help=REPORT_HELP, context_settings={"max_content_width": 100})
-@click.argument("database", type=click.Path(path_type=Path))
+@click.argument("database", type=DatabasePath())
 @click.option(
     "--images",
     type=click.Path(path_type=Path),
@@ -72,6 +73,8 @@ def report_command(database, images, out, score_cache, model, model_unfiltered, 
         written = write_report(rebuilt.report, images, out, notes=rebuilt.notes)
     except XdgFilterError as err:
         fail(err)
+    except OSError as err:  # --out under /proc, below a file, on a full disk
+        fail(OutputError(f"{out}: cannot write the report ({err.strerror or err})"))
     if not quiet:
         report = rebuilt.report
         run = f"run {report.edit.run_id}" if report.edit is not None else "no applied run"

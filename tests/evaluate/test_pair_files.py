@@ -1,5 +1,6 @@
 """Labelled pair lists (text, .npy), score TSVs, and matching labels to scores by name."""
 
+import io
 import os
 import pickle
 
@@ -140,6 +141,32 @@ def test_a_file_that_is_not_npy_is_an_error(tmp_path):
         pickle.dump([1, 2], file)
     with pytest.raises(EvaluationError, match="not a readable .npy"):
         load_pair_list_npy(tmp_path / "pickle.npy")
+
+
+def npy_bytes(save, rows):
+    buffer = io.BytesIO()
+    save(buffer, rows)
+    return buffer.getvalue()
+
+
+ROWS = np.array([["a.jpg", "b.jpg", "1"]])
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        (b"", "No data left in file"),  # np.load: EOFError
+        (npy_bytes(np.save, ROWS).replace(b"(1, 3)", b"(1, 3 "), "EOF in multi-line"),  # TokenError
+        (npy_bytes(np.savez, ROWS)[:30], "File is not a zip file"),  # BadZipFile
+        (npy_bytes(np.savez, ROWS), r"a .npz archive \(arrays: arr_0\), not a .npy array"),
+    ],
+    ids=["empty", "bad header", "truncated npz", "npz"],
+)
+def test_a_broken_npy_or_an_npz_named_npy_is_an_error(tmp_path, data, message):
+    path = tmp_path / "pairs.npy"
+    path.write_bytes(data)
+    with pytest.raises(EvaluationError, match=message):
+        load_pair_list_npy(path)
 
 
 def test_scores_tsv_keys_pairs_by_unordered_names_and_ignores_extra_columns(tmp_path):

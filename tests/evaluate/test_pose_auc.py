@@ -4,6 +4,8 @@ The ground truth has 6 images, so 15 pairs; each expected AUC below is worked ou
 from the standard pose_auc formula.
 """
 
+from pathlib import Path
+
 import numpy as np
 import pycolmap
 import pytest
@@ -161,6 +163,14 @@ def test_a_broken_model_file_is_an_error_naming_the_folder(tmp_path):
     (tmp_path / "images.txt").write_text("garbage\n")
     with pytest.raises(EvaluationError, match="cannot read the COLMAP model"):
         read_models(tmp_path)
+
+
+def test_a_folder_named_with_a_digit_that_is_not_ascii_is_not_a_model_number(gt, tmp_path):
+    """'²'.isdigit() is true and int('²') a ValueError: such a folder beside the numbered
+    models (here one holding a real model) is passed over, not a traceback."""
+    write(gt, tmp_path / "0")
+    write(gt, tmp_path / "\u00b2")
+    assert [Path(path).name for path, _ in read_models(tmp_path)] == ["0"]
 
 
 def test_a_ground_truth_of_several_models_is_an_error(gt, tmp_path):

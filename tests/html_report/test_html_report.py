@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from helpers.clirun import xdg
+from helpers.clirun import xdg, xdg_process
 from helpers.synthetic import file_hash, row_hashes
 
 from xdg_filter.colmap.database import ColmapDatabase
@@ -18,6 +18,7 @@ from xdg_filter.colmap.mapping import copy_database
 from xdg_filter.engine.score_store import store_path_for
 from xdg_filter.html_report import rebuild_report, report_dir_problem, write_report
 from xdg_filter.html_report.sources import PreEditGeometries
+from xdg_filter.image_files import read_image, write_image
 from xdg_filter.pipeline import FilterOptions, run
 from xdg_filter.scorers import ScorerOptions, make_scorer
 
@@ -121,7 +122,7 @@ def images_for(database: Path, folder: Path) -> Path:
             camera = cameras[of_image[image_id]]
             noise = rng.integers(0, 255, (camera.height // 16, camera.width // 16, 3), np.uint8)
             big = cv2.resize(noise, (camera.width, camera.height), interpolation=cv2.INTER_LINEAR)
-            cv2.imwrite(str(folder / name), big)
+            assert write_image(folder / name, big)
     return folder
 
 
@@ -295,3 +296,19 @@ def test_the_reports_sweep_is_the_sweep_of_the_same_scores(synthetic, scores_fil
     scorer = make_scorer("file", ScorerOptions(scores=(scores_file,)))
     _, expected = sweep(FilterOptions(database=synthetic.database), scorer, taus=DEFAULT_TAUS)
     assert sweep_of_report(report) == expected
+
+
+def test_image_and_report_folders_whose_names_are_not_utf8_are_read_and_written(
+    synthetic, scores_file, tmp_path
+):
+    """OpenCV's imread/imwrite take a C string: a folder name with a byte that is not UTF-8
+    (Python holds it as a surrogate) crashed the process with a segmentation fault while it
+    made the thumbnails. Run in a child process, so that a crash is an exit status here."""
+    images = images_for(synthetic.database, tmp_path / "photos\udcff")
+    out = tmp_path / "report\udcff"
+    applied = xdg_process(synthetic.database, "--scores", scores_file, "-q")
+    assert applied.returncode == 0, applied.stderr
+    result = xdg_process("report", synthetic.database, "--images", images, "--out", out, "-q")
+    assert result.returncode == 0, result.stderr
+    thumbs = list((out / "thumbs").iterdir())
+    assert thumbs and all(max(read_image(t).shape[:2]) <= 640 for t in thumbs)

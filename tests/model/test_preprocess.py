@@ -8,7 +8,14 @@ import torch
 from PIL import Image, ImageOps
 
 from xdg_filter.errors import ImageError
-from xdg_filter.model.preprocess import check_resolution, load_image, read_rgb, to_tensor
+from xdg_filter.model.preprocess import (
+    check_resolution,
+    load_image,
+    pil_resize,
+    read_rgb,
+    resize_to_square,
+    to_tensor,
+)
 
 R = 112
 
@@ -117,3 +124,11 @@ def test_the_tensor_is_channels_first_in_unit_range():
     assert tensor.shape == (3, 2, 2) and tensor.dtype == torch.float32
     expected = torch.tensor(image[0, 1, 1] / 255, dtype=torch.float32)
     torch.testing.assert_close(tensor[1, 0, 1], expected)
+
+
+def test_a_strip_far_wider_than_tall_is_resized_not_refused():
+    """A 20000 x 3 strip scaled to a 504-pixel long edge rounds its short side to 0 pixels,
+    which PIL refuses (a ValueError traceback in the XDG scorer and in training); it is 1."""
+    strip = np.full((3, 20000, 3), 128, dtype=np.uint8)
+    assert resize_to_square(strip, 504).shape == (504, 504, 3)
+    assert pil_resize(strip, (504, 0)).shape == (1, 504, 3)

@@ -16,13 +16,13 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pycolmap
 
 from xdg_filter.demo.objects import ObjectSceneOptions, make_object_scene
 from xdg_filter.demo.scene import COPY_NAMES, Scene, SceneOptions, make_scene
 from xdg_filter.errors import OutputError, UsageError
+from xdg_filter.image_files import write_image
 
 # A keypoint pair is one 3D point when the ray-cast points are closer than this (world
 # units). Keypoint noise is ~0.01 units here; a doppelganger match is copy_offset (6) off.
@@ -111,7 +111,7 @@ def quiet_colmap(level: int = 2):
 def render_images(scene: Scene, image_path: Path) -> None:
     image_path.mkdir(parents=True, exist_ok=True)
     for camera in scene.cameras:
-        if not cv2.imwrite(str(image_path / camera.name), scene.render(camera)):
+        if not write_image(image_path / camera.name, scene.render(camera)):
             raise OSError(f"could not write {image_path / camera.name}")
 
 

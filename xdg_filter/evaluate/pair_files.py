@@ -58,8 +58,10 @@ def read_labelled_pairs(path: str | Path) -> list[LabelledPair]:
     twice; the same pair with two different labels is an error.
     """
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise EvaluationError(f"labelled pair file {path} does not exist")
+    if not path.is_file():  # a folder, a device, a FIFO (reading one would block)
+        raise EvaluationError(f"labelled pair file {path} is not a regular file")
     rows = _npy_rows(path) if path.suffix.lower() == ".npy" else _text_rows(path)
     pairs = [_labelled_pair(fields, source) for fields, source in rows]
     if not pairs:
@@ -69,13 +71,21 @@ def read_labelled_pairs(path: str | Path) -> list[LabelledPair]:
 
 
 def _text_rows(path: Path) -> Iterable[tuple[Sequence[object], str]]:
-    with open(path, encoding="utf-8") as file:
-        for number, raw in enumerate(file, start=1):
-            line = raw.strip()
-            if not line or line.startswith("#"):
-                continue
-            fields = line.split("\t") if "\t" in line else line.split()
-            yield [f.strip() for f in fields], f"{path}:{number}"
+    try:
+        with open(path, encoding="utf-8") as file:
+            for number, raw in enumerate(file, start=1):
+                line = raw.strip()
+                if not line or line.startswith("#"):
+                    continue
+                fields = line.split("\t") if "\t" in line else line.split()
+                yield [f.strip() for f in fields], f"{path}:{number}"
+    except UnicodeDecodeError as err:
+        raise EvaluationError(
+            f"{path}: not UTF-8 text (expected lines 'image1 image2 label', or a .npy pair list "
+            "named *.npy)"
+        ) from err
+    except OSError as err:
+        raise EvaluationError(f"{path}: cannot read ({err.strerror or err})") from err
 
 
 def _npy_rows(path: Path) -> list[tuple[Sequence[object], str]]:
@@ -103,8 +113,8 @@ def _image_name(value: object, source: str) -> str:
     if isinstance(value, bytes):
         try:
             value = value.decode("utf-8")
-        except UnicodeDecodeError:
-            value = None
+        except UnicodeDecodeError as err:
+            raise EvaluationError(f"{source}: image name {value!r} is not UTF-8 text") from err
     if not isinstance(value, str) or not value:
         raise EvaluationError(f"{source}: image name {value!r} is not a non-empty string")
     return value
@@ -172,12 +182,21 @@ def load_pair_list_npy(path: str | Path) -> np.ndarray:
     """
     path = Path(path)
     try:
-        return np.load(path, allow_pickle=False)
+        loaded = np.load(path, allow_pickle=False)
     except ValueError as err:
         if "allow_pickle" not in str(err):
             raise EvaluationError(f"{path}: not a readable .npy file ({err})") from err
-    except OSError as err:
+    except Exception as err:  # EOFError (empty), BadZipFile, TokenError (header): the file's fault
         raise EvaluationError(f"{path}: not a readable .npy file ({err})") from err
+    else:
+        if not isinstance(loaded, np.lib.npyio.NpzFile):
+            return loaded
+        with loaded:
+            names = ", ".join(loaded.files)
+        raise EvaluationError(
+            f"{path}: a .npz archive (arrays: {names}), not a .npy array; save the pair list "
+            "with np.save"
+        )
 
     # np.load also says "allow_pickle" for a bare pickle or any non-.npy file: check the header.
     with open(path, "rb") as file:

@@ -16,6 +16,7 @@ from numpy.typing import ArrayLike
 from xdg_filter.evaluate.errors import EvaluationError
 from xdg_filter.evaluate.pairs import precision_recall_curve
 from xdg_filter.graph import connected_components
+from xdg_filter.image_files import write_image
 
 WHITE, BLACK, GREY = (255, 255, 255), (0, 0, 0), (150, 150, 150)
 RED, GREEN, BLUE = (40, 40, 220), (60, 160, 60), (200, 110, 30)  # BGR
@@ -25,8 +26,16 @@ _STRESS_NODES = 1000  # up to here a component is laid out by stress (O(N^2); 2-
 
 
 def _write(image: np.ndarray, path: str | Path | None) -> np.ndarray:
-    if path is not None and not cv2.imwrite(str(path), image):
-        raise EvaluationError(f"could not write the picture to {path} (folder missing?)")
+    if path is None:
+        return image
+    try:
+        written = write_image(path, image)
+    except OSError as err:
+        raise EvaluationError(f"could not write the picture to {path} ({err.strerror})") from None
+    if not written:
+        raise EvaluationError(
+            f"could not write the picture to {path}: give it an image extension (.png, .jpg)"
+        )
     return image
 
 

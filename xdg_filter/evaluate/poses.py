@@ -24,6 +24,11 @@ AUC_THRESHOLDS_DEG = (3, 5, 10, 30)
 _MODEL_FILES = ("images.bin", "images.txt")
 
 
+def is_model_number(name: str) -> bool:
+    """A numbered model folder's name as COLMAP writes them: ASCII digits."""
+    return name.isascii() and name.isdigit()
+
+
 def read_models(path: str | Path) -> list[tuple[str, pycolmap.Reconstruction]]:
     """Read a COLMAP model folder, or a folder of numbered model folders (``sparse/0``, ...).
 
@@ -35,7 +40,10 @@ def read_models(path: str | Path) -> list[tuple[str, pycolmap.Reconstruction]]:
     if _is_model(path):
         folders = [path]
     else:
-        numbered = [p for p in path.iterdir() if p.is_dir() and p.name.isdigit() and _is_model(p)]
+        # ASCII digits only: str.isdigit() also holds for '²', which int() refuses.
+        numbered = [
+            p for p in path.iterdir() if p.is_dir() and is_model_number(p.name) and _is_model(p)
+        ]
         folders = sorted(numbered, key=lambda p: int(p.name))
     if not folders:
         raise EvaluationError(

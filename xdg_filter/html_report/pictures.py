@@ -16,6 +16,8 @@ import cv2
 import numpy as np
 from PIL import Image
 
+from xdg_filter.image_files import read_image, write_image
+
 THUMB_EDGE = 640  # longest edge of a thumbnail, pixels
 PAIR_HEIGHT = 340  # height of each half of a pair picture
 MAX_LINES = 150  # inlier matches drawn per pair (evenly spaced over the stored order)
@@ -60,7 +62,7 @@ class Thumbnails:
         with self._lock:
             if name in self._decoded:
                 return self._decoded[name]
-        image = cv2.imread(str(self.folder.parent / thumb.file), cv2.IMREAD_COLOR)
+        image = read_image(self.folder.parent / thumb.file, cv2.IMREAD_COLOR)
         with self._lock:
             if len(self._decoded) >= self.keep:
                 self._decoded.pop(next(iter(self._decoded)))
@@ -90,7 +92,7 @@ class Thumbnails:
             image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
         self.folder.mkdir(parents=True, exist_ok=True)
         partial = target.with_name(f"{target.stem}.{threading.get_ident()}.part.jpg")
-        cv2.imwrite(str(partial), image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        write_jpeg(partial, image)
         partial.replace(target)  # a killed run leaves no truncated thumbnail under its hash
         with self._lock:
             self.made += 1
@@ -115,7 +117,7 @@ def _decode_at_least(path: Path, edge: int) -> np.ndarray | None:
         if long_side // factor >= edge:
             flags = reduced | cv2.IMREAD_IGNORE_ORIENTATION
             break
-    return cv2.imread(str(path), flags)
+    return read_image(path, flags)
 
 
 def _panel(thumb: np.ndarray | None, size: tuple[int, int]) -> tuple[np.ndarray, float, float]:
@@ -190,7 +192,7 @@ def draw_pair(
 
 
 def write_jpeg(path: Path, image: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
+    if not write_image(path, image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
         raise OSError(f"could not write {path}")
 
 

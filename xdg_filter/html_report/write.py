@@ -40,6 +40,7 @@ from xdg_filter.html_report.sections import (
     write_removed_list,
 )
 from xdg_filter.html_report.sources import Keypoints, PreEditGeometries, camera_sizes
+from xdg_filter.image_files import write_image
 from xdg_filter.report import Report, fmt_sizes
 
 MAX_PICTURED = 500  # removed pairs drawn; past it an even sample over p is drawn
@@ -389,10 +390,10 @@ def draw_models(report: Report, out_dir: Path) -> list[tuple[str, MappingResult,
             except Exception as err:  # a model folder moved or unreadable: say so, go on
                 pictures.append((None, f"model {k}: cannot read {model.path} ({err})"))
                 continue
-            import cv2
-
             title = f"{label} model {k}: {model.registered} images, {model.points} points"
-            cv2.imwrite(str(out_dir / name), draw_model_top_down(view, order, title=title))
+            if not write_image(out_dir / name, draw_model_top_down(view, order, title=title)):
+                pictures.append((None, f"model {k}: could not write {out_dir / name}"))
+                continue
             pictures.append((name, f"{title} (from above; cameras coloured by file-name order)"))
         shown.append((label, mapping, pictures))
     return shown

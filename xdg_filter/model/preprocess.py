@@ -24,6 +24,7 @@ from PIL import Image, ImageOps
 
 from xdg_filter.defaults import DEFAULT_RESOLUTION
 from xdg_filter.errors import ImageError
+from xdg_filter.image_files import read_image
 
 PATCH_SIZE = 14
 
@@ -56,7 +57,7 @@ def read_rgb(path: str | Path) -> np.ndarray:
     except ImageError:
         raise
     except Exception as pil_error:  # PIL cannot decode it: try OpenCV, as the reference does
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        bgr = read_image(path, cv2.IMREAD_COLOR)
         if bgr is None:
             raise ImageError(f"cannot read image {path}: {pil_error}") from None
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -66,6 +67,8 @@ def pil_resize(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """(H, W, 3) -> (size[1], size[0], 3) uint8; ``size`` is (width, height) as in PIL."""
     image = np.clip(image, 0, 255).astype(np.uint8)
     height, width = image.shape[:2]
+    # A side rounded to 0 (a 20000 x 3 panorama strip scaled to the long edge) is 1 pixel.
+    size = (max(1, int(size[0])), max(1, int(size[1])))
     if size == (width, height):
         return image
     shrinks = size[0] < width or size[1] < height

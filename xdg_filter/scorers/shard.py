@@ -31,6 +31,9 @@ def candidates_fingerprint(candidates: Sequence[CandidatePair]) -> str:
     return digest.hexdigest()[:16]
 
 
+MAX_SHARDS = 1_000_000
+
+
 def shard_of(
     candidates: Sequence[CandidatePair], image_ids: Sequence[int], index: int, count: int
 ) -> list[CandidatePair]:
@@ -61,6 +64,8 @@ class ShardSpec:
             raise UsageError(f"--shard {text!r}: expected K/N, e.g. 3/8") from None
         if not 1 <= k <= n:
             raise UsageError(f"--shard {text}: need 1 <= K <= N")
+        if n > MAX_SHARDS:  # the block arithmetic of graph.partition_pairs stays in int64
+            raise UsageError(f"--shard {text}: at most {MAX_SHARDS:,} slices")
         return cls(k - 1, n)
 
     def header(self, candidates: Sequence[CandidatePair]) -> str:
