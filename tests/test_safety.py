@@ -480,6 +480,12 @@ def test_the_demo_builds_only_into_a_new_or_empty_folder(tmp_path):
     result = subprocess.run([*demo, "--seed", "-1"], capture_output=True, text=True, timeout=120)
     assert result.returncode == ExitCode.USAGE and "--seed" in result.stderr, result.stderr
     assert not (tmp_path / "n").exists()
+    # A folder name that is not UTF-8: the demo's database would be made there, and the
+    # undo log's ATTACH refused it with a traceback after the whole build.
+    odd = tmp_path / "demo\udcff"
+    result = subprocess.run(demo[:-1] + [str(odd)], capture_output=True, text=True, timeout=120)
+    assert result.returncode == ExitCode.USAGE and "not valid UTF-8" in result.stderr
+    assert not odd.exists()
 
 
 def conflict_run(database, images, tmp_path, pause: str | None) -> subprocess.Popen:

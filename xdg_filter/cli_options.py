@@ -42,16 +42,11 @@ class DatabasePath(click.Path):
     def convert(self, value, param, ctx):
         if isinstance(value, str) and not value.strip():
             self.fail("an empty path: name the COLMAP database file", param, ctx)
+        from xdg_filter.colmap.sqlite_files import not_utf8_problem
+
         path = super().convert(value, param, ctx)
-        try:
-            str(path).encode("utf-8")
-        except UnicodeEncodeError:
-            self.fail(
-                f"{str(path).encode('utf-8', 'surrogateescape')!r} is not valid UTF-8: SQLite "
-                "and pycolmap take UTF-8 file names only; rename the file or its folder",
-                param,
-                ctx,
-            )
+        if problem := not_utf8_problem(path):
+            self.fail(problem, param, ctx)
         return path
 
 

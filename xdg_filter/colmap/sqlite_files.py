@@ -32,6 +32,24 @@ SQLITE_MAGIC = b"SQLite format 3\x00"
 SQLITE_SIDE_SUFFIXES = ("-wal", "-shm", "-journal")
 
 
+def not_utf8_problem(path: Path) -> str | None:
+    """Why SQLite cannot take ``path`` (resolved: the folders above it count too), or None.
+
+    Python holds a name that is not valid UTF-8 with surrogate escapes; it opens, but SQLite's
+    ATTACH (the undo log) and pycolmap take UTF-8 text only.
+    """
+    real = os.path.realpath(path)
+    try:
+        real.encode("utf-8")
+    except UnicodeEncodeError:
+        shown = real.encode("utf-8", "surrogateescape")
+        return (
+            f"{shown!r} is not valid UTF-8: SQLite and pycolmap take UTF-8 file names only; "
+            "rename the file or the folder above it"
+        )
+    return None
+
+
 def side_files(path: Path) -> list[Path]:
     """``path`` and the files SQLite keeps beside it (present or not)."""
     return [path, *(path.with_name(path.name + suffix) for suffix in SQLITE_SIDE_SUFFIXES)]

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from xdg_filter.colmap.sqlite_files import not_utf8_problem
 from xdg_filter.demo.objects import ObjectSceneOptions, make_object_scene
 from xdg_filter.demo.scene import COPY_NAMES, Scene, SceneOptions, make_scene
 from xdg_filter.errors import OutputError, UsageError
@@ -238,6 +239,8 @@ def folder_problem(folder: Path) -> str | None:
     holding anything else may be precious (a user's photos, a previous demo), and a second
     demo into the first one's folder raised FileExistsError with a traceback.
     """
+    if problem := not_utf8_problem(folder):
+        return problem  # the demo's database is made there
     if not folder.exists() and not folder.is_symlink():
         return None
     if not folder.is_dir():
