@@ -121,7 +121,7 @@ def demo_command(folder, seed, scene_name, known_answer, report_dir, as_json, qu
 @click.option(
     "--weights",
     type=click.Path(path_type=Path),
-    help="Check this checkpoint instead of the default search.",
+    help="Check this checkpoint instead of the default search (exit 11 if it does not load).",
 )
 @click.option(
     "--download",
@@ -132,6 +132,7 @@ def weights_command(weights, download) -> None:
     """Where the XDG weights are looked for, what was found, and how to get them.
 
     Order: --weights PATH, then $XDG_FILTER_WEIGHTS, then ~/.cache/xdg-filter/xdg.pth.
+    Exits 11 when the file named by --weights or the variable is missing or does not load.
     """
     from xdg_filter.weights import describe_weights, download_weights
 

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import json
+import math
 import os
+import tempfile
 from pathlib import Path
 
 import click
 
 from xdg_filter.cli_common import fail
 from xdg_filter.cli_options import device_option, json_option, resolution_option
-from xdg_filter.errors import XdgFilterError
+from xdg_filter.errors import UsageError, XdgFilterError
 from xdg_filter.model.xdg import resolve_device
 from xdg_filter.train import (
     PairSource,
@@ -55,6 +57,26 @@ def _sources(specs, roots, lists, what: str) -> list[PairSource]:
         except XdgFilterError as err:
             raise click.UsageError(f"--{what} {spec!r}: expected ROOT:LIST") from err
     return sources + [PairSource(Path(r), Path(p)) for r, p in zip(roots, lists, strict=True)]
+
+
+def _check_out_dir(out_dir: Path) -> None:
+    """Refuse an --out where no run folder can be made, before the images are read and the
+    model is built: create (and remove) a folder in the nearest existing folder on the way."""
+    existing = out_dir.absolute()
+    try:
+        while not existing.exists():
+            existing = existing.parent
+        os.rmdir(tempfile.mkdtemp(dir=existing))  # a file, /dev/null: NotADirectoryError
+    except OSError as err:
+        raise UsageError(
+            f"--out {out_dir}: cannot create the run folder ({existing}: {err.strerror})"
+        ) from None
+
+
+def _finite(ctx, param, value: float) -> float:
+    if not math.isfinite(value):
+        raise click.BadParameter(f"{value} is not a finite number")
+    return value
 
 
 @click.command("train", help=TRAIN_HELP, context_settings={"max_content_width": 100})
@@ -111,7 +133,13 @@ def _sources(specs, roots, lists, what: str) -> list[PairSource]:
     help="DA3 size; read off --init when given.",
 )
 @click.option("--epochs", type=click.IntRange(1), default=Recipe.epochs, show_default=True)
-@click.option("--lr", type=click.FloatRange(0, min_open=True), default=Recipe.lr, show_default=True)
+@click.option(
+    "--lr",
+    type=click.FloatRange(0, min_open=True),
+    callback=_finite,
+    default=Recipe.lr,
+    show_default=True,
+)
 @click.option(
     "--batch-size",
     type=click.IntRange(1),
@@ -132,10 +160,10 @@ def _sources(specs, roots, lists, what: str) -> list[PairSource]:
     help="Continue the run in --out after its last epoch (same pairs, recipe; --epochs may grow).",
 )
 @device_option()
-@click.option("--seed", type=int, default=Recipe.seed, show_default=True)
+@click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=Recipe.seed, show_default=True)
 @click.option(
     "--workers",
-    type=click.IntRange(0),
+    type=click.IntRange(0, 64),
     default=min(4, os.cpu_count() or 1),
     show_default="min(4, CPU cores)",
     help="Image-loading processes.",
@@ -158,10 +186,12 @@ def train(
     except ValueError as err:
         raise click.UsageError(str(err)) from err
     try:
+        _check_out_dir(out_dir)
+        start_from = resume_checkpoint(out_dir) if resume else init  # a damaged state fails here
         train_pairs = read_sources(train_sources)
         val_pairs = read_sources(val_sources) if val_sources else []
         images = check_images([*train_pairs, *val_pairs])
-        model, start = initial_model(resume_checkpoint(out_dir) if resume else init, backbone, seed)
+        model, start = initial_model(start_from, backbone, seed)
         if main_process:
             click.echo(
                 f"xdg-filter: {len(train_pairs)} training and {len(val_pairs)} validation "

@@ -88,7 +88,11 @@ def how_to_get_weights() -> str:
 
 
 def describe_weights(path: str | Path | None = None) -> str:
-    """What ``xdg-filter weights`` prints: where it looks, what it found, how to get the file."""
+    """What ``xdg-filter weights`` prints: where it looks, what it found, how to get the file.
+
+    A file the user named (``--weights`` or the variable) that is missing or does not load is
+    a WeightsError, not a report: the command then exits 11, so a script can check a file.
+    """
     env = os.environ.get(WEIGHTS_ENV)
     lines = [
         "XDG weights are looked for in this order:",
@@ -96,10 +100,7 @@ def describe_weights(path: str | Path | None = None) -> str:
         f"  2. {'$' + WEIGHTS_ENV:<22}{env or '(not set)'}",
         f"  3. {'user cache':<22}{default_cache_path()}",
     ]
-    try:
-        location = find_weights(path)
-    except WeightsError as err:
-        return "\n".join([*lines, f"error: {err}", how_to_get_weights()])
+    location = find_weights(path)
     if location is None:
         return "\n".join([*lines, "found: nothing", how_to_get_weights()])
     lines.append(f"found: {location.path} (from {location.source})")
@@ -111,6 +112,8 @@ def describe_weights(path: str | Path | None = None) -> str:
         backbone = infer_backbone(state_dict, location.path)
         load_strict(XDGClassifier(XDGConfig(backbone=backbone)), state_dict, location.path)
     except WeightsError as err:
+        if location.source != "user cache":
+            raise
         return "\n".join([*lines, f"  not loadable: {err}"])
     parameters = sum(v.numel() for v in state_dict.values())
     lines += [

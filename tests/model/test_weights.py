@@ -5,12 +5,15 @@ from __future__ import annotations
 import argparse
 import builtins
 import hashlib
+from pathlib import Path
 
 import pytest
 import torch
+from click.testing import CliRunner
 from helpers.random_models import randomise_
 
-from xdg_filter.errors import WeightsError
+from xdg_filter.cli_extras import weights_command
+from xdg_filter.errors import ExitCode, WeightsError
 from xdg_filter.model.da3 import DA3Backbone
 from xdg_filter.model.weights import read_checkpoint
 from xdg_filter.model.xdg import XDGClassifier, XDGConfig
@@ -127,6 +130,24 @@ def test_a_missing_file_is_a_weights_error(tmp_path):
         read_checkpoint(tmp_path / "nope.pth")
 
 
+UNREADABLE = Path("/proc/self/mem")  # a file whose every read fails with EIO
+
+
+@pytest.mark.skipif(not UNREADABLE.is_file(), reason="needs Linux /proc")
+def test_a_file_that_cannot_be_read_is_a_weights_error():
+    with pytest.raises(WeightsError, match="cannot read /proc/self/mem: Input/output error"):
+        read_checkpoint(UNREADABLE)
+
+
+@pytest.mark.parametrize("layout", ["only", "extra", "dec"])
+def test_a_state_dict_with_keys_that_are_not_strings_is_refused(tmp_path, state_dict, layout):
+    path = tmp_path / "xdg.pth"
+    odd = {1: torch.zeros(2)} if layout == "only" else {**state_dict, 2: torch.zeros(2)}
+    torch.save({"dec": odd} if layout == "dec" else odd, path)
+    with pytest.raises(WeightsError, match="keys that are not strings: [12]"):
+        XDGClassifier.from_checkpoint(path)
+
+
 # --- the official DA3 hub checkpoint as the backbone of a fresh model --------------------------
 
 
@@ -233,9 +254,52 @@ def test_describe_reports_parameters_and_fingerprint_of_what_it_found(home, stat
     assert "loads strictly: yes" in text
 
 
-def test_describe_reports_a_file_that_does_not_load(home):
+def test_describe_reports_a_cached_file_that_does_not_load(home):
+    touch(default_cache_path())
+    assert "not loadable: cannot read" in describe_weights()
+
+
+def test_describe_refuses_a_named_file_that_does_not_load(home, monkeypatch):
     bad = touch(home / "bad.pth")
-    assert "not loadable: cannot read" in describe_weights(bad)
+    with pytest.raises(WeightsError, match="cannot read"):
+        describe_weights(bad)
+    monkeypatch.setenv(WEIGHTS_ENV, str(bad))
+    with pytest.raises(WeightsError, match="cannot read"):
+        describe_weights()
+
+
+def assert_weights_command_fails(weights: str, message: str) -> None:
+    run = CliRunner().invoke(weights_command, ["--weights", weights])
+    assert run.exit_code == ExitCode.WEIGHTS, run.output
+    assert message in run.stderr and "Traceback" not in run.stderr
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (None, "named.pth: file not found"),
+        ({1: torch.zeros(2)}, "keys that are not strings"),
+        (torch.zeros(2), "no state dict found"),
+    ],
+)
+def test_weights_command_exits_11_when_the_named_file_does_not_load(home, content, message):
+    if content is not None:
+        torch.save(content, home / "named.pth")
+    assert_weights_command_fails(str(home / "named.pth"), message)
+
+
+def test_weights_command_exits_11_for_an_empty_name(home):
+    assert_weights_command_fails("", "--weights .: file not found")
+
+
+@pytest.mark.skipif(not UNREADABLE.is_file(), reason="needs Linux /proc")
+def test_weights_command_exits_11_for_a_file_that_cannot_be_read(home):
+    assert_weights_command_fails(str(UNREADABLE), "cannot read /proc/self/mem")
+
+
+def test_weights_command_reports_and_exits_0_when_nothing_is_named_or_found(home):
+    run = CliRunner().invoke(weights_command, [])
+    assert run.exit_code == 0 and "found: nothing" in run.stdout
 
 
 def test_download_without_network_or_hub_package_says_what_to_do(home, monkeypatch):

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
+import pytest
 import torch
 from click.testing import CliRunner
 
@@ -11,6 +13,7 @@ from xdg_filter.cli_train import train
 from xdg_filter.errors import ExitCode
 from xdg_filter.model.da3 import DA3Backbone
 from xdg_filter.model.xdg import XDGClassifier
+from xdg_filter.train.state import STATE_FILE
 
 
 def write_pairs(path, pairs):
@@ -62,3 +65,89 @@ def test_train_command_reports_unreadable_images_before_training(demo_pairs, tmp
     assert run.exit_code == ExitCode.IMAGES
     assert "2 of 4" in run.output and "missing_1.png" in run.output
     assert not (tmp_path / "run").exists()
+
+
+def run_train(tmp_path, pairs: str, *args):
+    """``train`` on ``pairs`` (ROOT:LIST); the run ends with a documented code, no traceback."""
+    out = [] if "--out" in args else ["--out", str(tmp_path / "run")]
+    run = CliRunner().invoke(train, ["--train", pairs, *out, *args])
+    assert isinstance(run.exception, SystemExit), repr(run.exception)
+    assert "Traceback" not in run.stderr
+    return run
+
+
+def real_pairs(demo_pairs) -> str:
+    return f"{demo_pairs.root}:{demo_pairs.pairs_txt}"
+
+
+def missing_images(demo_pairs, tmp_path) -> str:
+    """Pairs whose images are missing: exit 8 when they are read, so a check that must come
+    first fails fast without it, and never trains."""
+    listing = tmp_path / "pairs.txt"
+    listing.write_text("missing_1.png missing_2.png 1\n")
+    return f"{demo_pairs.root}:{listing}"
+
+
+@pytest.mark.parametrize("out", ["a file", "/dev/null", "a file/sub", "/proc/x"])
+def test_an_out_that_cannot_be_a_folder_is_refused_before_the_images_are_read(
+    demo_pairs, tmp_path, out
+):
+    (tmp_path / "a file").write_text("not a folder")
+    out = out if out.startswith("/") else str(tmp_path / out)
+    run = run_train(tmp_path, missing_images(demo_pairs, tmp_path), "--out", out)
+    assert run.exit_code == ExitCode.USAGE, run.output
+    assert f"--out {out}: cannot create the run folder" in run.stderr
+
+
+@pytest.mark.parametrize(
+    ("option", "value"),
+    [
+        ("--seed", "-1"),
+        ("--seed", "99999999999999999999"),
+        ("--workers", "99999999999999999999"),
+        ("--lr", "nan"),
+        ("--lr", "inf"),
+        ("--lr", "0"),
+    ],
+)
+def test_out_of_range_numbers_are_bad_usage(demo_pairs, tmp_path, option, value):
+    run = run_train(tmp_path, missing_images(demo_pairs, tmp_path), option, value)
+    assert run.exit_code == ExitCode.USAGE, run.output
+    assert f"Invalid value for '{option}'" in run.stderr
+
+
+def truncated_state(path):
+    torch.save({"checkpoint": "epoch_00.pth", "optimizer": torch.zeros(1000)}, path)
+    path.write_bytes(path.read_bytes()[:300])
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [
+        lambda path: path.write_bytes(b"garbage bytes, not a pickle"),
+        lambda path: path.write_bytes(b""),
+        truncated_state,
+        lambda path: torch.save({"checkpoint": "epoch_00.pth"}, path),
+    ],
+    ids=["garbage", "empty", "truncated", "hand-edited"],
+)
+def test_resume_from_a_damaged_training_state_says_how_to_start_over(demo_pairs, tmp_path, damage):
+    (tmp_path / "run").mkdir()
+    damage(tmp_path / "run" / STATE_FILE)
+    run = run_train(tmp_path, real_pairs(demo_pairs), "--resume")
+    assert run.exit_code == ExitCode.USAGE, run.output
+    assert f"{STATE_FILE} is damaged" in run.stderr and "start over with a new --out" in run.stderr
+
+
+def test_an_init_checkpoint_with_keys_that_are_not_strings_is_a_weights_error(demo_pairs, tmp_path):
+    torch.save({1: torch.zeros(2)}, tmp_path / "init.pth")
+    run = run_train(tmp_path, real_pairs(demo_pairs), "--init", str(tmp_path / "init.pth"))
+    assert run.exit_code == ExitCode.WEIGHTS, run.output
+    assert "init.pth: not a state dict; keys that are not strings: 1" in run.stderr
+
+
+@pytest.mark.skipif(not Path("/proc/self/mem").is_file(), reason="needs Linux /proc")
+def test_an_init_checkpoint_that_cannot_be_read_is_a_weights_error(demo_pairs, tmp_path):
+    run = run_train(tmp_path, real_pairs(demo_pairs), "--init", "/proc/self/mem")
+    assert run.exit_code == ExitCode.WEIGHTS, run.output
+    assert "cannot read /proc/self/mem: Input/output error" in run.stderr

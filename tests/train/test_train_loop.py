@@ -76,6 +76,26 @@ def test_resume_refuses_a_changed_recipe(labelled, straight_run):
               val_pairs, device="cpu", resume=True, progress=False)  # fmt: skip
 
 
+@pytest.mark.parametrize(
+    ("edit", "reason"),
+    [
+        (lambda state: state.pop("recipe"), "no recipe"),
+        (lambda state: state["recipe"].update(momentum=0.9), "its recipe: .*'momentum'"),
+        (lambda state: state["recipe"].update(flip_prob=2), "its recipe: flip_prob"),
+    ],
+    ids=["no recipe", "unknown recipe key", "bad recipe value"],
+)
+def test_resume_refuses_a_hand_edited_training_state(
+    labelled, straight_run, tmp_path, edit, reason
+):
+    state = torch.load(straight_run[2] / STATE_FILE, weights_only=True)
+    edit(state)
+    torch.save(state, tmp_path / STATE_FILE)
+    with pytest.raises(TrainingError, match=rf"{STATE_FILE} is damaged \({reason}.*new --out"):
+        train(small_model(), labelled[0][:2], tmp_path, tiny_recipe(), device="cpu",
+              resume=True, progress=False)  # fmt: skip
+
+
 def test_a_new_run_refuses_to_overwrite_a_training_run(labelled, straight_run):
     with pytest.raises(TrainingError, match="--resume"):
         train(small_model(), labelled[0], straight_run[2], tiny_recipe(), device="cpu")

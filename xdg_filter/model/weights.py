@@ -50,6 +50,11 @@ def unwrap_layout(checkpoint: object, source: str | Path = "checkpoint") -> dict
                 break
     if not isinstance(checkpoint, Mapping) or not checkpoint:
         raise WeightsError(f"{source}: no state dict found (expected a dict of tensors)")
+    odd_keys = sorted(repr(k) for k in checkpoint if not isinstance(k, str))
+    if odd_keys:
+        raise WeightsError(
+            f"{source}: not a state dict; keys that are not strings: {_format_keys(odd_keys)}"
+        )
     others = sorted(str(k) for k, v in checkpoint.items() if not isinstance(v, Tensor))
     if others:
         raise WeightsError(
@@ -61,8 +66,11 @@ def unwrap_layout(checkpoint: object, source: str | Path = "checkpoint") -> dict
 def _is_safetensors(path: Path) -> bool:
     if path.suffix == ".safetensors":
         return True
-    with path.open("rb") as f:
-        head = f.read(9)
+    try:
+        with path.open("rb") as f:
+            head = f.read(9)
+    except OSError as err:  # EIO, EACCES: unreadable, whatever it holds
+        raise WeightsError(f"cannot read {path}: {err.strerror or err}") from None
     # safetensors: an 8-byte little-endian header length, then the JSON header.
     return len(head) == 9 and head[8:9] == b"{" and not head.startswith((b"PK", b"\x80"))
 

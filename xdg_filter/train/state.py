@@ -21,6 +21,9 @@ from xdg_filter.train.recipe import Recipe
 
 STATE_FILE = "training_state.pt"
 BEST_FILE = "best.pth"
+# What save_epoch writes (but "format"): a resumed run needs every one.
+_STATE_KEYS = {"checkpoint", "optimizer", "scheduler", "rng", "epoch", "step", "best_epoch",
+               "best_ap", "recipe", "num_train_pairs", "world_size"}  # fmt: skip
 _RESUMABLE_CHANGES = {"epochs"}  # a resumed run may extend training (the reference's --max_epochs)
 
 
@@ -108,15 +111,36 @@ def resume_checkpoint(out_dir: str | Path) -> Path:
 
 
 def _read_state(out_dir: Path) -> dict:
+    """The saved state, its recipe as a Recipe; a damaged or hand-edited file is refused."""
     path = out_dir / STATE_FILE
     if not path.is_file():
         raise TrainingError(f"--resume: no {STATE_FILE} in {out_dir}")
-    return torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # garbage, truncated, empty: torch raises a different class for each
+        raise _damaged(path, "not a readable torch file") from None
+    if not isinstance(state, dict) or not isinstance(state.get("checkpoint"), str):
+        raise _damaged(path, "no checkpoint name")
+    missing = sorted(_STATE_KEYS - set(state))
+    if missing:
+        raise _damaged(path, f"no {', '.join(missing)}")
+    try:
+        state["recipe"] = Recipe(**{k: _tuples(v) for k, v in state["recipe"].items()})
+    except (AttributeError, TypeError, ValueError) as err:
+        raise _damaged(path, f"its recipe: {err}") from None
+    return state
+
+
+def _damaged(path: Path, reason: str) -> TrainingError:
+    return TrainingError(
+        f"--resume: {path} is damaged ({reason}); start over with a new --out (add --init "
+        f"{path.parent / 'checkpoints'}/epoch_NN.pth to start from its trained weights)"
+    )
 
 
 def restore(out_dir, model, optimizer, scheduler, recipe, processes, result):
     state = _read_state(out_dir)
-    saved = Recipe(**{k: _tuples(v) for k, v in state["recipe"].items()})
+    saved = state["recipe"]
     changed = [k for k, v in recipe.to_json().items() if saved.to_json()[k] != v]
     refused = sorted(set(changed) - _RESUMABLE_CHANGES)
     if refused:
