@@ -13,6 +13,7 @@ from pathlib import Path
 
 import click
 
+from xdg_filter.colmap.sqlite_files import not_utf8_problem
 from xdg_filter.defaults import (
     CONFLICT_MAX_IMAGES,
     DEFAULT_MIN_INLIERS,
@@ -42,8 +43,6 @@ class DatabasePath(click.Path):
     def convert(self, value, param, ctx):
         if isinstance(value, str) and not value.strip():
             self.fail("an empty path: name the COLMAP database file", param, ctx)
-        from xdg_filter.colmap.sqlite_files import not_utf8_problem
-
         path = super().convert(value, param, ctx)
         if problem := not_utf8_problem(path):
             self.fail(problem, param, ctx)
