@@ -160,3 +160,19 @@ def test_da3_hub_init_loads_the_backbone_with_zero_effect_lora_and_fresh_heads(t
     assert all(not m.lora_b.weight.any() for m in model.da3.modules() if hasattr(m, "lora_b"))
     with pytest.raises(Exception, match="--backbone base"):
         initial_model(tmp_path / "da3-small.pt", backbone="base")
+
+
+def test_a_checkpoint_that_cannot_be_written_is_an_output_error_keeping_what_was_saved(
+    labelled, tmp_path
+):
+    """A write into the run folder that fails mid-training (a disk filling up; here a file
+    where the checkpoints folder must be) raised the OSError with a traceback; it says what
+    stays and how to go on (exit 15), and leaves no partial file."""
+    from xdg_filter.errors import ExitCode, OutputError
+
+    (tmp_path / "checkpoints").write_text("not a folder")
+    with pytest.raises(OutputError, match="--resume continues") as raised:
+        train(small_model(), labelled[0][:1], tmp_path, tiny_recipe(epochs=1), device="cpu",
+              progress=False)  # fmt: skip
+    assert raised.value.code == ExitCode.OUTPUT
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoints", LOG_FILE]

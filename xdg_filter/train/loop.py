@@ -46,6 +46,7 @@ from xdg_filter.train.state import (
     TrainingResult,
     restore,
     save_epoch,
+    writing,
 )
 
 LOG_FILE = "log.jsonl"
@@ -249,11 +250,12 @@ class _Log:
     def __init__(self, path: Path | None):
         self.path = path
         if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
+            with writing(path):
+                path.parent.mkdir(parents=True, exist_ok=True)
 
     def write(self, **record) -> None:
         if self.path is None:
             return
         record = {"time": round(time.time(), 3), **record}
-        with self.path.open("a", encoding="utf-8") as f:
+        with writing(self.path), self.path.open("a", encoding="utf-8") as f:
             f.write(json.dumps(record) + "\n")

@@ -7,6 +7,7 @@ the state names. RNG states are saved for every process, since each draws its ow
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 from dataclasses import dataclass, field
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from xdg_filter.errors import ExitCode, XdgFilterError
+from xdg_filter.errors import ExitCode, OutputError, XdgFilterError
 from xdg_filter.model.weights import load_strict, read_checkpoint
 from xdg_filter.train import distributed
 from xdg_filter.train.recipe import Recipe
@@ -83,8 +84,9 @@ def save_epoch(
         weights = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
         _atomic_save(weights, checkpoint)
         if is_best:
-            shutil.copyfile(checkpoint, out_dir / f".{BEST_FILE}.tmp")
-            os.replace(out_dir / f".{BEST_FILE}.tmp", out_dir / BEST_FILE)
+            with writing(out_dir / BEST_FILE):
+                shutil.copyfile(checkpoint, out_dir / f".{BEST_FILE}.tmp")
+                os.replace(out_dir / f".{BEST_FILE}.tmp", out_dir / BEST_FILE)
         state = {
             "format": "xdg-filter training state 1",
             # The weights are the epoch checkpoint's (not copied: it is 0.49 GB for Base).
@@ -187,8 +189,26 @@ def _tuples(value):
     return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
 
 
+@contextlib.contextmanager
+def writing(path: Path):
+    """A write into the run folder that fails (disk full, a file where a folder must be) is an
+    OutputError (exit 15) saying what stays, not a traceback in the middle of training."""
+    try:
+        yield
+    except (OSError, RuntimeError) as err:  # torch.save says RuntimeError for a failed write
+        raise OutputError(
+            f"cannot write {path} ({err}); the epochs saved before it stay, and --resume "
+            "continues from the last one once there is room"
+        ) from None
+
+
 def _atomic_save(obj, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with writing(path):
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            torch.save(obj, tmp)
+            os.replace(tmp, path)
+        finally:
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)  # a partial file of half a gigabyte
