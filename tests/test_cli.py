@@ -419,7 +419,7 @@ def test_an_output_folder_that_cannot_be_created_is_refused_before_the_edit(
     result = xdg(
         synthetic.database, "--scores", scores_file, "--then-map", "--output", blocker / "models"
     )
-    assert result.exit_code == ExitCode.USAGE and "cannot create the model folder" in result.stderr
+    assert result.exit_code == ExitCode.USAGE and "cannot create the folder" in result.stderr
 
 
 def test_the_readme_exit_code_table_is_the_generated_one():

@@ -55,7 +55,7 @@ def test_a_read_only_folder_is_refused(synthetic, scores_file, tmp_path):
             + ["--output", locked / "new" / "sparse"]
         )
         assert run.returncode == 2, run.stderr
-        assert f"cannot create the model folder (the folder {locked} is read-only)" in run.stderr
+        assert f"cannot create the folder (the folder {locked} is read-only)" in run.stderr
         assert "Traceback" not in run.stderr
         assert row_hashes(synthetic.database) == before
         assert not (locked / "new").exists()

@@ -126,17 +126,18 @@ def name_over_limit(path: str, extra: str = "") -> tuple[int, int] | None:
 
 
 def folder_target_problem(path: str) -> str | None:
-    """Why no model folder can be created or written at ``path`` (an absolute, resolved path),
-    or None: it is a file, or the nearest existing folder above it is a file or read-only."""
+    """Why no output folder (models, a report) can be created or written at ``path`` (an
+    absolute, resolved path), or None: it is a file, or the nearest existing folder above it is
+    a file or read-only."""
     if os.path.exists(path) and not os.path.isdir(path):
         return "is a file; give a folder"
     existing = path
     while not os.path.exists(existing) and os.path.dirname(existing) != existing:
         existing = os.path.dirname(existing)
     if not os.path.isdir(existing):
-        return f"cannot create the model folder ({existing} is a file)"
+        return f"cannot create the folder ({existing} is a file)"
     if not os.access(existing, os.W_OK | os.X_OK):
-        return f"cannot create the model folder (the folder {existing} is read-only)"
+        return f"cannot create the folder (the folder {existing} is read-only)"
     return None
 
 
