@@ -151,3 +151,20 @@ def test_an_init_checkpoint_that_cannot_be_read_is_a_weights_error(demo_pairs, t
     run = run_train(tmp_path, real_pairs(demo_pairs), "--init", "/proc/self/mem")
     assert run.exit_code == ExitCode.WEIGHTS, run.output
     assert "cannot read /proc/self/mem: Input/output error" in run.stderr
+
+
+def test_a_cpu_step_too_large_for_the_memory_is_warned_with_a_batch_size_that_fits():
+    """The defaults (16 pairs at 560 px) need about 140 GiB a CPU step with Base; the
+    out-of-memory killer ended such a run without a word. The estimate is the measured peak
+    per pair, scaled by the pixels."""
+    from xdg_filter.cli_train import CPU_GIB_PER_PAIR_AT_560, cpu_memory_warning
+    from xdg_filter.engine.batching import GIB
+    from xdg_filter.train import Recipe
+
+    warning = cpu_memory_warning("base", Recipe(), 24 * GIB)
+    assert warning is not None and "141 GiB" in warning and "--batch-size 2" in warning
+    assert cpu_memory_warning("base", Recipe(batch_size=2), 24 * GIB) is None
+    small = Recipe(resolution=280, batch_size=64)  # a quarter of the pixels: 1.1 GiB a pair
+    assert "--batch-size 22" in cpu_memory_warning("small", small, 24 * GIB)
+    assert "a lower --resolution" in cpu_memory_warning("base", Recipe(), 4 * GIB)
+    assert CPU_GIB_PER_PAIR_AT_560["small"] < CPU_GIB_PER_PAIR_AT_560["base"]
