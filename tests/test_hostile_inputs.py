@@ -292,3 +292,45 @@ def test_a_shard_count_past_a_million_is_a_usage_error():
     assert ShardSpec.parse(f"1/{MAX_SHARDS}").count == MAX_SHARDS
     with pytest.raises(UsageError, match="at most"):
         ShardSpec.parse("1/99999999999999999999")  # int64 overflow in the block arithmetic
+
+
+@pytest.mark.parametrize("option", ["--scores-out", "--graph-png"])
+def test_an_output_never_replaces_a_file_in_the_image_folder(base, option):
+    """--scores-out or --graph-png naming a photo replaced it with a table or a picture
+    (exit 0, even with --dry-run); a new file beside the photos is still allowed."""
+    space = Workspace(base)
+    photos = space.folder / "images"
+    photos.mkdir()
+    photo = photos / "street_00.png"
+    photo.write_bytes(b"\x89PNG a user's photo")
+    code, stderr = run_cli(
+        space.database, "--scores", base[1], "--dry-run", "--images", photos, option, photo
+    )
+    assert code == ExitCode.USAGE and "a file in the image folder" in stderr, stderr
+    assert photo.read_bytes() == b"\x89PNG a user's photo"
+    code, stderr = run_cli(
+        space.database, "--scores", base[1], "--dry-run", option, photos / "new.png"
+    )
+    assert code == 0, stderr
+
+
+@pytest.mark.parametrize(
+    "env",
+    [
+        {"WORLD_SIZE": "abc"},
+        {"WORLD_SIZE": ""},
+        {"WORLD_SIZE": "2", "RANK": "x"},
+        {"WORLD_SIZE": "2", "RANK": "0", "LOCAL_RANK": "zz"},
+        {"WORLD_SIZE": "2", "RANK": "5"},  # waited in torch's rendezvous for ever, deaf to SIGTERM
+        {"WORLD_SIZE": "2", "RANK": "0"},  # no MASTER_ADDR: torch.distributed cannot start
+    ],
+)
+def test_torchrun_variables_torchrun_would_never_set_are_a_usage_error(base, env):
+    from helpers.clirun import xdg_process
+
+    space = Workspace(base)
+    before = digest(space.database)
+    result = xdg_process(space.database, "--scores", base[1], env=env, timeout=60)
+    assert result.returncode == ExitCode.USAGE, result.stderr
+    assert "Traceback" not in result.stderr and ("WORLD_SIZE" in result.stderr), result.stderr
+    assert digest(space.database) == before

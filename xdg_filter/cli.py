@@ -37,6 +37,7 @@ from xdg_filter.distributed import DistributedScorer, Worker
 from xdg_filter.errors import Interrupted, MappingError, XdgFilterError, exit_code_table
 from xdg_filter.evaluate.sweep import format_sweep_table
 from xdg_filter.faults import pause_point
+from xdg_filter.launch import from_environment
 from xdg_filter.pipeline import (
     FilterOptions,
     run,
@@ -88,6 +89,10 @@ class FilterGroup(click.Group):
         self.commands["filter"].format_help(ctx, formatter)
 
     def invoke(self, ctx):
+        try:
+            from_environment()  # torchrun's variables, once, before any command reads them
+        except XdgFilterError as err:
+            fail(err)
         try:
             return super().invoke(ctx)
         except KeyboardInterrupt:

@@ -12,5 +12,9 @@ from xdg_filter.launch import from_environment
 
 def fail(err: XdgFilterError) -> None:
     """Print ``xdg-filter: error: ...`` (naming the rank under torchrun) and exit with its code."""
-    click.echo(f"{from_environment().who}: error: {err}", err=True)
+    try:
+        who = from_environment().who
+    except XdgFilterError:  # torchrun's variables are what is wrong
+        who = "xdg-filter"
+    click.echo(f"{who}: error: {err}", err=True)
     sys.exit(int(err.code))

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from xdg_filter.errors import UsageError
 from xdg_filter.graph import partition_pairs
 from xdg_filter.launch import from_environment
 from xdg_filter.scorers.base import PairScores, Scorer, ScoringInputs
@@ -45,7 +46,13 @@ class Worker:
 
         if not dist.is_initialized():
             backend = "nccl" if torch.cuda.is_available() else "gloo"
-            dist.init_process_group(backend=backend)
+            try:
+                dist.init_process_group(backend=backend)
+            except ValueError as err:  # MASTER_ADDR or MASTER_PORT missing: not torchrun's
+                raise UsageError(
+                    f"torch.distributed cannot start ({err}); launch with torchrun, or unset "
+                    "WORLD_SIZE to run one process"
+                ) from None
             if backend == "nccl":
                 torch.cuda.set_device(self.local_rank)
 

@@ -124,6 +124,19 @@ def check_run_outputs(options: FilterOptions) -> None:
     protected = protected_files(options.database, None, options.reads)
     planned = planned_outputs(options)
     check_outputs(planned, protected)
+    if options.images is not None:
+        # --scores-out or --graph-png naming a photo replaced it (exit 0, even with --dry-run).
+        # The score store is exempt: beside a database kept among its photos, it is our own.
+        photos = Path(options.images).resolve()
+        for out in planned:
+            real = Path(os.path.realpath(out.path))
+            if out.folder or out.sqlite or not os.path.lexists(real):
+                continue
+            if photos in real.parents:
+                raise UsageError(
+                    f"{out.option} {out.path}: a file in the image folder {options.images}; an "
+                    "output never replaces one, write it elsewhere"
+                )
     if options.report is not None:
         from xdg_filter.html_report import report_dir_problem
 

@@ -103,6 +103,10 @@ def test_a_file_that_is_not_a_checkpoint_is_refused(tmp_path):
     path.write_bytes(bytes(range(256)) * 4)
     with pytest.raises(WeightsError, match="cannot read"):
         read_checkpoint(path)
+    # A line of text: torch's weights-only unpickler raised KeyError on it (a traceback).
+    path.write_text("junk\n")
+    with pytest.raises(WeightsError, match="not a valid checkpoint"):
+        read_checkpoint(path)
 
 
 class _WritesAFileWhenUnpickled:

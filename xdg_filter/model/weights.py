@@ -106,6 +106,10 @@ def _torch_load(path: Path) -> object:
     except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile) as err:
         reason = str(err).split(". ")[0] or type(err).__name__
         raise WeightsError(f"cannot read {path}: corrupted or truncated file ({reason})") from None
+    except Exception as err:  # torch's weights-only unpickler on garbage: KeyError, IndexError...
+        raise WeightsError(
+            f"cannot read {path}: not a valid checkpoint ({type(err).__name__}: {err})"
+        ) from None
 
 
 def _weights_only_detail(message: str) -> str:
