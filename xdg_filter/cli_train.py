@@ -207,7 +207,7 @@ def train(
         recipe = Recipe(
             epochs=epochs, lr=lr, batch_size=batch_size, resolution=resolution, seed=seed
         )
-        resolve_device(device)  # a device that cannot work fails before the images are read
+        where = resolve_device(device)  # a device that cannot work fails before the images
     except ValueError as err:
         raise click.UsageError(str(err)) from err
     try:
@@ -217,7 +217,6 @@ def train(
         val_pairs = read_sources(val_sources) if val_sources else []
         images = check_images([*train_pairs, *val_pairs])
         model, start = initial_model(start_from, backbone, seed)
-        where = resolve_device(device)
         if main_process and where.type == "cpu":
             warning = cpu_memory_warning(model.config.backbone, recipe, free_memory_bytes(where))
             if warning:
