@@ -159,6 +159,27 @@ def test_a_header_naming_a_column_twice_is_an_error(synthetic, tmp_path):
     assert "header names column(s) p_match more than once" in result.stderr
 
 
+def test_a_header_with_stray_spaces_is_read_as_the_header(synthetic, scores_file, tmp_path):
+    """'p_match ' (a trailing space from a spreadsheet) made the header a data line: "p_match
+    'p_match ' is not a number"."""
+    lines = scores_file.read_text().splitlines()
+    body = [line for line in lines if not line.startswith(("#", "image1"))]
+    spaced = tmp_path / "spaced.tsv"
+    spaced.write_text("image1 \t image2\tp_match \n" + "\n".join(body) + "\n")
+    plain = xdg_json(synthetic.database, "--scores", scores_file, "--dry-run")
+    again = xdg_json(synthetic.database, "--scores", spaced, "--dry-run")
+    assert again[0] == 0 and again[1]["removed"] == plain[1]["removed"]
+
+
+def test_an_unknown_image_name_is_shown_cut_short(synthetic, tmp_path):
+    """A damaged score file's 5 MB "name" was echoed whole into the error message."""
+    damaged = tmp_path / "damaged.tsv"
+    damaged.write_text("image1\timage2\tp_match\n" + "x" * 5_000_000 + "\tA_1.png\t0.5\n")
+    result = xdg(synthetic.database, "--scores", damaged, "--dry-run")
+    assert result.exit_code == ExitCode.SCORES
+    assert "(5,000,000 characters)" in result.stderr and len(result.stderr) < 2000
+
+
 def test_pairs_out_writes_kept_and_removed_lists(synthetic, scores_file, tmp_path):
     prefix = tmp_path / "pairs"
     assert (

@@ -106,13 +106,14 @@ def read_score_lines(path: Path, text: str | None = None) -> list[ScoreLine]:
             continue
         fields = raw.split("\t")
         where = f"{path}:{number}"
-        if columns is None and "p_match" in fields:
-            repeated = sorted({name for name in fields if fields.count(name) > 1 and name})
+        names = [field.strip() for field in fields]  # "p_match " is the header too
+        if columns is None and "p_match" in names:
+            repeated = sorted({name for name in names if names.count(name) > 1 and name})
             if repeated:
                 raise ScoresError(
                     f"{where}: header names column(s) {', '.join(repeated)} more than once"
                 )
-            columns = {name: k for k, name in enumerate(fields)}
+            columns = {name: k for k, name in enumerate(names)}
             missing = {"image1", "image2", "p_match"} - set(columns)
             if missing:
                 raise ScoresError(f"{where}: header lacks column(s) {', '.join(sorted(missing))}")
@@ -172,8 +173,11 @@ def match_scores_to_pairs(
     return p_match
 
 
-def shorten(items: Sequence[str], limit: int = 10) -> str:
-    shown = ", ".join(items[:limit])
+def shorten(items: Sequence[str], limit: int = 10, width: int = 80) -> str:
+    """The first ``limit`` items, each cut to ``width`` characters (a 5 MB "name" in a damaged
+    file was echoed whole into the error message)."""
+    cut = [i if len(i) <= width else f"{i[:width]}... ({len(i):,} characters)" for i in items]
+    shown = ", ".join(cut[:limit])
     return shown + (f", ... ({len(items) - limit} more)" if len(items) > limit else "")
 
 
