@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 import tempfile
 from pathlib import Path
@@ -11,7 +10,12 @@ from pathlib import Path
 import click
 
 from xdg_filter.cli_common import fail
-from xdg_filter.cli_options import device_option, json_option, resolution_option
+from xdg_filter.cli_options import (
+    FiniteFloatRange,
+    device_option,
+    json_option,
+    resolution_option,
+)
 from xdg_filter.engine.batching import GIB, free_memory_bytes
 from xdg_filter.errors import UsageError, XdgFilterError
 from xdg_filter.model.xdg import resolve_device
@@ -98,12 +102,6 @@ def cpu_memory_warning(backbone: str, recipe: Recipe, available: int) -> str | N
     )
 
 
-def _finite(ctx, param, value: float) -> float:
-    if not math.isfinite(value):
-        raise click.BadParameter(f"{value} is not a finite number")
-    return value
-
-
 @click.command("train", help=TRAIN_HELP, context_settings={"max_content_width": 100})
 @click.option(
     "--train",
@@ -160,8 +158,7 @@ def _finite(ctx, param, value: float) -> float:
 @click.option("--epochs", type=click.IntRange(1), default=Recipe.epochs, show_default=True)
 @click.option(
     "--lr",
-    type=click.FloatRange(0, min_open=True),
-    callback=_finite,
+    type=FiniteFloatRange(0, min_open=True),
     default=Recipe.lr,
     show_default=True,
 )
