@@ -14,6 +14,11 @@ in several models, which is not a repair). Printed: pairs
 removed, doppelganger pairs kept, true pairs removed (half their inliers true or more) and,
 of those, the ones with four fifths or more true (not mixed), the verdict and the model sizes.
 
+``--views N``, ``--image-scale F`` and ``--context-contrast C`` render a variant of each kind
+(N views instead of its default; the image size and focal length times F; the table's or the
+street ground's texture contrast C, 1 by default): scenes the settings were never chosen on,
+e.g. a 64-view turntable like a real all-round capture. Each is cached under its own name.
+
 ``--leave-out NAME`` (repeatable) drops those images from a copy of each scene's database (as
 if never photographed; the cache is untouched): what a scene is without its hardest views.
 
@@ -72,23 +77,63 @@ SENSITIVITY = {
 }
 
 
-def cached_scene(cache: Path, kind: str, seed: int) -> DemoScene:
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """How a rendered scene departs from its kind's defaults (None / 1.0: the default)."""
+
+    views: int | None = None  # num_images
+    image_scale: float = 1.0  # width, height and focal length times this
+    context_contrast: float | None = None  # the table's (objects) or ground's (street)
+
+    def name(self, kind: str, seed: int) -> str:
+        """The cache folder: ``kind_seed`` for the defaults, with the variant after."""
+        name = f"{kind}_{seed}"
+        if self.views is not None:
+            name += f"_views{self.views}"
+        if self.image_scale != 1.0:
+            name += f"_scale{self.image_scale:g}"
+        if self.context_contrast is not None:
+            name += f"_contrast{self.context_contrast:g}"
+        return name
+
+    def options(self, kind: str, seed: int):
+        base = SceneOptions(seed=seed) if kind == "street" else ObjectSceneOptions(kind, seed)
+        changes: dict = {}
+        if self.views is not None:
+            changes["num_images"] = self.views
+        if self.image_scale != 1.0:
+            changes["width"] = round(base.width * self.image_scale)
+            changes["height"] = round(base.height * self.image_scale)
+            changes["focal_length"] = base.focal_length * self.image_scale
+        if self.context_contrast is not None:
+            field = "context_contrast" if kind == "street" else "table_contrast"
+            changes[field] = self.context_contrast
+        return dataclasses.replace(base, **changes)
+
+
+def cached_scene(cache: Path, kind: str, seed: int, variant: Variant = Variant()) -> DemoScene:
     """The scene from the cache, rendered and matched there first if it is not yet.
 
     Two evaluations may share the cache (the comparison of cues beside a sensitivity run):
     the build holds a lock on the scene, so the second waits and reads what the first built
     (without it, each removed the other's half-built database and pycolmap aborted).
     """
-    folder = cache / f"{kind}_{seed}"
+    name = variant.name(kind, seed)
+    folder = cache / name
     record = folder / "demo.pkl"
     cache.mkdir(parents=True, exist_ok=True)
-    with open(cache / f"{kind}_{seed}.lock", "a") as lock:
+    with open(cache / f"{name}.lock", "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
+        options = variant.options(kind, seed)
         if record.exists():
-            return pickle.loads(record.read_bytes())
+            demo = pickle.loads(record.read_bytes())
+            if demo.options == options:
+                return demo
+            # Rendered by an older renderer (its options differ, e.g. the symmetric kind's
+            # table before session 14): rendered again, never judged as what it is not.
+            print(f"{name}: the cached scene is out of date; rendering it again", file=sys.stderr)
         if folder.exists():
             shutil.rmtree(folder)
-        options = SceneOptions(seed=seed) if kind == "street" else ObjectSceneOptions(kind, seed)
         demo = build_demo(folder / "scene", options)
         partial = folder / "demo.pkl.partial"
         partial.write_bytes(pickle.dumps(demo))
@@ -176,10 +221,10 @@ def removed_by(p_match: dict[int, float]) -> list[int]:
     return sorted(pid for pid, p in p_match.items() if p < THRESHOLD)
 
 
-def scene_rows(demo: DemoScene, workdir: Path) -> list[dict]:
+def scene_rows(demo: DemoScene, workdir: Path, scorers=None) -> list[dict]:
     candidates, _ = candidates_of(demo)
     rows = [{"run": "unfiltered", **judge(demo, [], workdir)}]
-    for scorer in (GeometricScorer(), ConflictScorer()):
+    for scorer in scorers or (GeometricScorer(), ConflictScorer()):
         scores = scorer.score(ScoringInputs(candidates, demo.database_path, demo.image_path))
         rows.append({"run": scorer.name, **judge(demo, removed_by(scores.p_match), workdir)})
     return rows
@@ -220,21 +265,39 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--leave-out", action="append", default=[], metavar="NAME", help="an image to drop"
     )
+    parser.add_argument("--views", type=int, help="render each kind with this many views")
+    parser.add_argument(
+        "--image-scale", type=float, default=1.0, help="image size and focal length times this"
+    )
+    parser.add_argument(
+        "--context-contrast", type=float, help="the table's (or street's ground) texture contrast"
+    )
+    parser.add_argument(
+        "--conflict-only", action="store_true", help="leave the geometric scorer out"
+    )
     args = parser.parse_args(argv)
+    if args.views is not None and not 4 <= args.views <= 400:
+        parser.error("--views: from 4 to 400")
+    if not 0.25 <= args.image_scale <= 4:
+        parser.error("--image-scale: from 0.25 to 4")
+    if args.context_contrast is not None and not 0 <= args.context_contrast <= 2:
+        parser.error("--context-contrast: from 0 to 2")
+    variant = Variant(args.views, args.image_scale, args.context_contrast)
     pycolmap.logging.minloglevel = 2
     rows = []
     with tempfile.TemporaryDirectory(prefix="xdg-dev-scenes-") as scratch:
         for kind in args.scene or KINDS:
             for seed in args.seed or (0, 1, 2):
-                demo = cached_scene(args.cache, kind, seed)
-                label = {"scene": f"{kind} {seed}"}
+                demo = cached_scene(args.cache, kind, seed, variant)
+                label = {"scene": variant.name(kind, seed)}
                 if args.leave_out:
                     demo = leave_out(demo, args.leave_out, Path(scratch))
                     label["scene"] += f" without {len(args.leave_out)} image(s)"
                 if args.sensitivity:
                     rows.append({**label, **sensitivity_row(demo, Path(scratch))})
                 else:
-                    rows += [{**label, **row} for row in scene_rows(demo, Path(scratch))]
+                    scorers = (ConflictScorer(),) if args.conflict_only else None
+                    rows += [{**label, **row} for row in scene_rows(demo, Path(scratch), scorers)]
                 print(f"{kind} {seed}: {rows[-1]}", file=sys.stderr, flush=True)
     print_table(rows)
     return 0

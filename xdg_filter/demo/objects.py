@@ -52,11 +52,17 @@ class ObjectSceneOptions:
     ring_radius: float = 4.6  # turntable / symmetric: camera distance from the box axis
     camera_height: float = 2.4
     duplicate_offset: float = 5.0  # duplicates: distance between the two boxes along x
-    table_contrast: float = 1.0  # 0: a plain table (the symmetric kind uses 0)
+    # The table's texture contrast; 0 is a plain table. None: 0 for the symmetric kind (no
+    # context at all), 1 for the others. (Until session 14 the symmetric kind's default was 1
+    # by mistake: its box stood on the textured table like the turntable's.)
+    table_contrast: float | None = None
 
     def __post_init__(self):
         if self.kind not in OBJECT_KINDS:
             raise ValueError(f"kind must be one of {OBJECT_KINDS}, got {self.kind!r}")
+        if self.table_contrast is None:
+            contrast = 0.0 if self.kind == "symmetric" else 1.0
+            object.__setattr__(self, "table_contrast", contrast)
 
 
 def _faces(center, size, textures, copies, shades=(1.0, 0.8, 0.9, 0.85, 1.1)):
