@@ -32,7 +32,8 @@ from xdg_filter.errors import Interrupted, XdgFilterError
     type=click.Choice(("street", "turntable", "duplicates", "symmetric")),
     default="street",
     show_default=True,
-    help="street: two identical buildings; turntable, duplicates, symmetric: tabletop objects.",
+    help="street: two identical buildings; turntable, duplicates, symmetric: tabletop objects "
+    "(a box with two identical sides, two identical boxes, a near-symmetric box on a plain table).",
 )
 @click.option(
     "--known-answer",
@@ -54,7 +55,8 @@ def demo_command(folder, seed, scene_name, known_answer, report_dir, as_json, qu
     the weight-free default of --scorer auto (the conflict scorer: no weights, no GPU; it maps
     a private copy to judge) removes the doppelganger pairs and the filtered database maps
     correctly. --scene turntable, duplicates or symmetric renders a tabletop object instead
-    (the duplicates stay folded on some seeds). Exits 1 if the filter did not repair the fold.
+    (the duplicates stay folded on some seeds; the near-symmetric box on its plain table, with
+    no context round it, on every seed tried). Exits 1 if the filter did not repair the fold.
     About a minute on 2 CPU cores (the tabletop scenes: two to three).
     """
     import tempfile
@@ -107,7 +109,9 @@ def demo_command(folder, seed, scene_name, known_answer, report_dir, as_json, qu
         if as_json:
             click.echo(json.dumps(result.report.to_json(), indent=2))
     if not result.repaired:
-        click.echo("demo: the filtered scene is not correct; please report this", err=True)
+        click.echo(
+            f"demo: the filtered scene is not correct; {not_repaired_hint(scene_name)}", err=True
+        )
         sys.exit(1)
     click.echo(
         "demo: repaired: the fold is gone"
@@ -143,3 +147,18 @@ def weights_command(weights, download) -> None:
         click.echo(describe_weights(weights))
     except XdgFilterError as err:
         fail(err)
+
+
+def not_repaired_hint(scene_name: str) -> str:
+    """What to make of a demo the filter did not repair: a known limit, or a bug to report."""
+    if scene_name == "symmetric":
+        return (
+            "a known limit: the weight-free scorer repairs no near-symmetric object on a plain "
+            "background (README, Status and limits)"
+        )
+    if scene_name == "duplicates":
+        return (
+            "a known limit on some seeds: the weight-free scorer repairs about half of the "
+            "duplicated boxes (README, Status and limits)"
+        )
+    return "please report this"
