@@ -178,6 +178,7 @@ def fmt_mapping(m: MappingResult) -> str:
     mre = [f"{x.mean_reprojection_error:.2f}" for x in m.models]
     return (
         f"{m.mapper}: {m.registered_text} registered ({m.registered_total}/{m.images_total} "
-        f"images), {sum(x.points for x in m.models)} points, MRE {' / '.join(mre) or '-'} px, "
+        f"images{f'; {m.in_several_models} in two models or more' if m.in_several_models else ''}"
+        f"), {sum(x.points for x in m.models)} points, MRE {' / '.join(mre) or '-'} px, "
         f"{m.seconds:.1f} s"
     )

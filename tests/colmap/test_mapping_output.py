@@ -71,3 +71,23 @@ def test_numbered_folders_this_tool_did_not_write_need_overwrite(tmp_path):
         check_model_output(output, overwrite=False)
     check_model_output(output, overwrite=True)  # refused only without --overwrite
     check_model_output(tmp_path / "not" / "yet" / "there", overwrite=False)  # created later
+
+
+def test_an_image_registered_in_two_models_is_counted_once(tmp_path):
+    """pycolmap 4.2.1's incremental mapper can register an image in a later model too (seen on
+    the rendered near-symmetric box, seed 5: 32 + 7 models of 32 images, the 7 in both); the
+    total said "39/32 images" registered."""
+    from xdg_filter.colmap.mapping import MappingResult, ModelSummary
+    from xdg_filter.report import fmt_mapping
+
+    names = [f"img_{k:02d}.png" for k in range(32)]
+    models = (
+        ModelSummary(32, 1200, 0.31, tuple(names), tmp_path / "0"),
+        ModelSummary(7, 150, 0.42, tuple(names[21:28]), tmp_path / "1"),
+    )
+    result = MappingResult("incremental", models, 32, tmp_path, 3.0)
+    assert result.registered_total == 32 and result.in_several_models == 7
+    assert result.to_json()["registered_total"] == 32
+    assert "32 + 7 registered (32/32 images; 7 in two models or more)" in fmt_mapping(result)
+    alone = MappingResult("incremental", models[:1], 40, tmp_path, 3.0)
+    assert alone.in_several_models == 0 and "(32/40 images)," in fmt_mapping(alone)

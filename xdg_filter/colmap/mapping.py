@@ -69,7 +69,14 @@ class MappingResult:
 
     @property
     def registered_total(self) -> int:
-        return sum(m.registered for m in self.models)
+        """Images registered in any model, each counted once: pycolmap's mapper can register
+        an image in two models (a later model may start from images an earlier one holds)."""
+        return len(set().union(*(m.image_names for m in self.models)))
+
+    @property
+    def in_several_models(self) -> int:
+        """Images registered in more than one model."""
+        return sum(m.registered for m in self.models) - self.registered_total
 
     @property
     def registered_text(self) -> str:
@@ -81,6 +88,7 @@ class MappingResult:
             "mapper": self.mapper,
             "models": [m.to_json() for m in self.models],
             "registered_total": self.registered_total,
+            "in_several_models": self.in_several_models,
             "images_total": self.images_total,
             "output": str(self.output),
             "seconds": round(self.seconds, 3),
