@@ -110,6 +110,10 @@ def test_the_verdict_tells_a_repair_from_a_fold_taken_apart():
         assert report.summary().startswith(f"{verdict}: ")
         assert report.one_model == (verdict == "correct")
     assert cases["split"].correct  # every model right: what a repair alone does not mean
+    # A second model of images the first already holds (pycolmap makes them) splits nothing.
+    again = model(1, {"a2": 0.02}, {"A": 1})
+    assert FoldReport([right_a, again], 2).verdict == "correct"
+    assert FoldReport([right_a, right_b, again], 4).verdict == "split"
     assert not FoldReport([], 2).one_model and FoldReport([], 2).verdict == "no model"
 
 

@@ -75,8 +75,14 @@ class FoldReport:
     @property
     def one_model(self) -> bool:
         """One model with every camera in place: what a repair must give (a fold taken apart
-        into separate models is not repaired)."""
-        return self.correct and len(self.models) == 1
+        into separate models is not repaired). pycolmap's mapper can also make a second model
+        of images the first already holds (the near-symmetric box, seed 5: 32 + 7 of 32
+        images); such a model adds nothing and splits nothing, so one model holding every
+        registered image counts as one model."""
+        if not self.correct:
+            return False
+        registered = set().union(*(m.center_errors for m in self.models))
+        return any(set(m.center_errors) == registered for m in self.models)
 
     @property
     def verdict(self) -> str:
