@@ -14,9 +14,10 @@ in several models, which is not a repair). Printed: pairs
 removed, doppelganger pairs kept, true pairs removed (half their inliers true or more) and,
 of those, the ones with four fifths or more true (not mixed), the verdict and the model sizes.
 
-``--views N``, ``--image-scale F`` and ``--context-contrast C`` render a variant of each kind
-(N views instead of its default; the image size and focal length times F; the table's or the
-street ground's texture contrast C, 1 by default): scenes the settings were never chosen on,
+``--views N``, ``--image-scale F``, ``--context-contrast C`` and ``--patches P`` render a
+variant of each kind (N views instead of its default; the image size and focal length times F;
+the table's or the street ground's texture contrast C, 1 by default, 0 for the symmetric kind;
+P unique patches on the near-symmetric box instead of 1): scenes the settings were never chosen on,
 e.g. a 64-view turntable like a real all-round capture. Each is cached under its own name.
 
 ``--leave-out NAME`` (repeatable) drops those images from a copy of each scene's database (as
@@ -84,6 +85,7 @@ class Variant:
     views: int | None = None  # num_images
     image_scale: float = 1.0  # width, height and focal length times this
     context_contrast: float | None = None  # the table's (objects) or ground's (street)
+    unique_patches: int = 1  # the symmetric kind's
 
     def name(self, kind: str, seed: int) -> str:
         """The cache folder: ``kind_seed`` for the defaults, with the variant after."""
@@ -94,6 +96,8 @@ class Variant:
             name += f"_scale{self.image_scale:g}"
         if self.context_contrast is not None:
             name += f"_contrast{self.context_contrast:g}"
+        if self.unique_patches != 1 and kind == "symmetric":
+            name += f"_patches{self.unique_patches}"
         return name
 
     def options(self, kind: str, seed: int):
@@ -108,6 +112,8 @@ class Variant:
         if self.context_contrast is not None:
             field = "context_contrast" if kind == "street" else "table_contrast"
             changes[field] = self.context_contrast
+        if self.unique_patches != 1 and kind == "symmetric":
+            changes["unique_patches"] = self.unique_patches
         return dataclasses.replace(base, **changes)
 
 
@@ -275,6 +281,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--conflict-only", action="store_true", help="leave the geometric scorer out"
     )
+    parser.add_argument(
+        "--patches", type=int, default=1, help="the symmetric kind's unique patches (1 to 40)"
+    )
     args = parser.parse_args(argv)
     if args.views is not None and not 4 <= args.views <= 400:
         parser.error("--views: from 4 to 400")
@@ -282,7 +291,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--image-scale: from 0.25 to 4")
     if args.context_contrast is not None and not 0 <= args.context_contrast <= 2:
         parser.error("--context-contrast: from 0 to 2")
-    variant = Variant(args.views, args.image_scale, args.context_contrast)
+    if not 1 <= args.patches <= 40:
+        parser.error("--patches: from 1 to 40")
+    variant = Variant(args.views, args.image_scale, args.context_contrast, args.patches)
     pycolmap.logging.minloglevel = 2
     rows = []
     with tempfile.TemporaryDirectory(prefix="xdg-dev-scenes-") as scratch:

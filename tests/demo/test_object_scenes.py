@@ -70,3 +70,41 @@ def test_each_kind_folds_unfiltered_and_maps_correctly_without_its_doppelganger_
         )
     assert reports["plain"].folded
     assert reports["known"].one_model, reports["known"].summary()
+
+
+def test_the_symmetric_kind_stands_on_a_plain_table_and_the_others_on_a_textured_one():
+    """The near-symmetric box has no context round it (until session 14 it stood on the
+    turntable's textured table by mistake); the table rows of an image show it."""
+    spread = {}
+    for kind in ("symmetric", "turntable"):
+        scene = make_object_scene(ObjectSceneOptions(kind=kind, **SMALL))
+        assert scene.options.table_contrast == (0.0 if kind == "symmetric" else 1.0)
+        image = scene.render(scene.cameras[0]).astype(float)
+        spread[kind] = float(image[-12:].std())  # the bottom rows: the table before the box
+    assert spread["symmetric"] < 1e-3 < 0.03 < spread["turntable"]
+    textured = make_object_scene(ObjectSceneOptions(kind="symmetric", table_contrast=1.0, **SMALL))
+    assert textured.render(textured.cameras[0])[-12:].astype(float).std() > 0.03
+
+
+def test_more_unique_patches_leave_the_rest_of_the_scene_as_it_was():
+    one = make_object_scene(ObjectSceneOptions(kind="symmetric", seed=2, **SMALL))
+    five = make_object_scene(
+        ObjectSceneOptions(kind="symmetric", seed=2, unique_patches=5, **SMALL)
+    )
+    for a, b in zip(one.cameras, five.cameras, strict=True):
+        np.testing.assert_array_equal(a.R, b.R)
+        np.testing.assert_array_equal(a.t, b.t)
+    extra = five.quads[len(one.quads) - 1 : -1]  # the table comes last in both
+    assert len(five.quads) == len(one.quads) + 4 and len(extra) == 4
+    faces = five.quads[:4]
+    for patch in extra:
+        face = next(f for f in faces if np.allclose(f.normal, patch.normal))
+        # On its face: 1 mm proud, inside its edges, and of the face's copy.
+        offset = patch.origin - face.origin
+        assert np.dot(offset, face.normal) == pytest.approx(1e-3)
+        for corner in (offset, offset + patch.edge_u, offset + patch.edge_v):
+            for edge in (face.edge_u, face.edge_v):
+                assert 0 <= np.dot(corner, edge) / np.dot(edge, edge) <= 1
+        assert patch.copy == face.copy
+    with pytest.raises(ValueError, match="unique_patches must be >= 1"):
+        ObjectSceneOptions(kind="symmetric", unique_patches=0)

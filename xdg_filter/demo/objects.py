@@ -56,10 +56,16 @@ class ObjectSceneOptions:
     # context at all), 1 for the others. (Until session 14 the symmetric kind's default was 1
     # by mistake: its box stood on the textured table like the turntable's.)
     table_contrast: float | None = None
+    # symmetric: unique patches on the box. The first is the front face's (always the same);
+    # each further one lands on a face and a place drawn from the seed, so a near-symmetric
+    # object can differ from its half turn in many small places, as a real one does.
+    unique_patches: int = 1
 
     def __post_init__(self):
         if self.kind not in OBJECT_KINDS:
             raise ValueError(f"kind must be one of {OBJECT_KINDS}, got {self.kind!r}")
+        if self.unique_patches < 1:
+            raise ValueError(f"unique_patches must be >= 1, got {self.unique_patches}")
         if self.table_contrast is None:
             contrast = 0.0 if self.kind == "symmetric" else 1.0
             object.__setattr__(self, "table_contrast", contrast)
@@ -85,6 +91,25 @@ def _faces(center, size, textures, copies, shades=(1.0, 0.8, 0.9, 0.85, 1.1)):
         Quad(np.asarray(o, float), u, v, t, shade, copy)
         for (o, u, v), t, copy, shade in zip(faces, textures, copies, shades, strict=True)
     ]
+
+
+def _more_patches(opt: ObjectSceneOptions, textures: list, faces: list[Quad]) -> list[Quad]:
+    """The symmetric kind's unique patches after the first: each on one of the four side
+    ``faces`` (a place and size drawn from a generator of its own, so the scene's other draws
+    stay as with one patch), 1 mm proud of it, with a texture of its own and the face's copy."""
+    rng = np.random.default_rng([opt.seed, 1])
+    patches = []
+    for _ in range(opt.unique_patches - 1):
+        face = faces[int(rng.integers(4))]
+        fw, fh = rng.uniform(0.15, 0.3), rng.uniform(0.15, 0.3)  # of the face's edges
+        a, b = rng.uniform(0.05, 0.95 - fw), rng.uniform(0.05, 0.95 - fh)
+        u, v = fw * face.edge_u, fh * face.edge_v
+        lift = 1e-3 * face.normal / np.linalg.norm(face.normal)
+        origin = face.origin + a * face.edge_u + b * face.edge_v + lift
+        extent = (float(np.linalg.norm(u)), float(np.linalg.norm(v)))
+        textures.append(noise_texture(rng, extent, 200, 1.0))
+        patches.append(Quad(origin, u, v, len(textures) - 1, face.shade, face.copy))
+    return patches
 
 
 def _half_turn(center_xy) -> tuple[np.ndarray, np.ndarray]:
@@ -118,6 +143,7 @@ def make_object_scene(options: ObjectSceneOptions | None = None) -> Scene:
             origin = np.array([-sx / 2 + 0.15 * sx, -sy / 2 - 1e-3, 0.15 * sz])
             patch = texture((w, h))
             quads.append(Quad(origin, np.array([w, 0, 0.0]), np.array([0, 0, h]), patch, 1.0, 0))
+            quads += _more_patches(opt, textures, quads[:4])
         twin = _half_turn((0.0, 0.0))
     else:
         faces = [texture((sx, sz)), texture((sy, sz)), texture((sx, sz)), texture((sy, sz))]
