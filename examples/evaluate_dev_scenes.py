@@ -17,7 +17,8 @@ of those, the ones with four fifths or more true (not mixed), the verdict and th
 ``--views N``, ``--image-scale F``, ``--context-contrast C`` and ``--patches P`` render a
 variant of each kind (N views instead of its default; the image size and focal length times F;
 the table's or the street ground's texture contrast C, 1 by default, 0 for the symmetric kind;
-P unique patches on the near-symmetric box instead of 1): scenes the settings were never chosen on,
+P unique patches on the near-symmetric box instead of 1; ``--conflict-only`` leaves the geometric
+scorer out): scenes the settings were never chosen on,
 e.g. a 64-view turntable like a real all-round capture. Each is cached under its own name.
 
 ``--leave-out NAME`` (repeatable) drops those images from a copy of each scene's database (as
@@ -293,6 +294,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--context-contrast: from 0 to 2")
     if not 1 <= args.patches <= 40:
         parser.error("--patches: from 1 to 40")
+    if args.patches != 1 and "symmetric" not in (args.scene or KINDS):
+        parser.error("--patches: only the symmetric kind carries patches (add --scene symmetric)")
     variant = Variant(args.views, args.image_scale, args.context_contrast, args.patches)
     pycolmap.logging.minloglevel = 2
     rows = []

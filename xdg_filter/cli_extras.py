@@ -110,7 +110,8 @@ def demo_command(folder, seed, scene_name, known_answer, report_dir, as_json, qu
             click.echo(json.dumps(result.report.to_json(), indent=2))
     if not result.repaired:
         click.echo(
-            f"demo: the filtered scene is not correct; {not_repaired_hint(scene_name)}", err=True
+            f"demo: the filtered scene is not correct; {not_repaired_hint(scene_name, known_answer, result.unfiltered.folded)}",
+            err=True,
         )
         sys.exit(1)
     click.echo(
@@ -149,8 +150,12 @@ def weights_command(weights, download) -> None:
         fail(err)
 
 
-def not_repaired_hint(scene_name: str) -> str:
-    """What to make of a demo the filter did not repair: a known limit, or a bug to report."""
+def not_repaired_hint(scene_name: str, known_answer: bool, folded_unfiltered: bool) -> str:
+    """What to make of a demo the filter did not repair: a known limit of the weight-free
+    scorer on a scene that folded, or a bug to report (the known answer failing, or a scene
+    that did not fold unfiltered)."""
+    if known_answer or not folded_unfiltered:
+        return "please report this"
     if scene_name == "symmetric":
         return (
             "a known limit: the weight-free scorer repairs no near-symmetric object on a plain "

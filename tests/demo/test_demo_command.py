@@ -62,3 +62,21 @@ def _verified_pairs(database: Path, min_inliers: int) -> set[frozenset[str]]:
         ]
     # COLMAP's pair_id: image_id1 * 2147483647 + image_id2 with image_id1 < image_id2.
     return {frozenset((names[k // 2147483647], names[k % 2147483647])) for k in pair_ids}
+
+
+def test_a_demo_left_folded_says_whether_that_is_a_known_limit_or_a_bug():
+    """Only the weight-free scorer on a scene that folded has known limits (the plain-table
+    symmetric box, some duplicated boxes); the known answer failing, or a scene that did not
+    fold unfiltered, is a bug to report."""
+    from xdg_filter.cli_extras import not_repaired_hint
+
+    assert "known limit" in not_repaired_hint("symmetric", False, True)
+    assert "known limit on some seeds" in not_repaired_hint("duplicates", False, True)
+    for scene, known, folded in [
+        ("street", False, True),
+        ("turntable", False, True),
+        ("symmetric", True, True),
+        ("duplicates", True, True),
+        ("symmetric", False, False),
+    ]:
+        assert not_repaired_hint(scene, known, folded) == "please report this"

@@ -101,10 +101,22 @@ def test_more_unique_patches_leave_the_rest_of_the_scene_as_it_was():
         face = next(f for f in faces if np.allclose(f.normal, patch.normal))
         # On its face: 1 mm proud, inside its edges, and of the face's copy.
         offset = patch.origin - face.origin
-        assert np.dot(offset, face.normal) == pytest.approx(1e-3)
+        assert 1.5e-3 < np.dot(offset, face.normal) < 6e-3
         for corner in (offset, offset + patch.edge_u, offset + patch.edge_v):
             for edge in (face.edge_u, face.edge_v):
                 assert 0 <= np.dot(corner, edge) / np.dot(edge, edge) <= 1
         assert patch.copy == face.copy
+    heights = [round(float(np.dot(p.origin - f.origin, f.normal)), 6) for p, f in _on_faces(five)]
+    assert len(set(heights)) == len(heights)  # no two patches tie in depth where they overlap
     with pytest.raises(ValueError, match="unique_patches must be >= 1"):
         ObjectSceneOptions(kind="symmetric", unique_patches=0)
+    with pytest.raises(ValueError, match="only the symmetric kind"):
+        ObjectSceneOptions(kind="turntable", unique_patches=3)
+
+
+def _on_faces(scene):
+    """(patch, its face) of every unique patch of a symmetric scene."""
+    faces = scene.quads[:4]
+    return [
+        (q, next(f for f in faces if np.allclose(f.normal, q.normal))) for q in scene.quads[5:-1]
+    ]

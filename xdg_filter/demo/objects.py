@@ -53,8 +53,11 @@ class ObjectSceneOptions:
     camera_height: float = 2.4
     duplicate_offset: float = 5.0  # duplicates: distance between the two boxes along x
     # The table's texture contrast; 0 is a plain table. None: 0 for the symmetric kind (no
-    # context at all), 1 for the others. (Until session 14 the symmetric kind's default was 1
-    # by mistake: its box stood on the textured table like the turntable's.)
+    # context at all), 1 for the others, resolved when the options are made (so
+    # dataclasses.replace of the kind keeps the old kind's value). Until session 14 the
+    # symmetric kind's default was 1 by mistake: its box stood on the textured table like the
+    # turntable's. A plain table draws nothing from the seed's generator, so the cameras'
+    # jitter differs from the textured table's at the same seed.
     table_contrast: float | None = None
     # symmetric: unique patches on the box. The first is the front face's (always the same);
     # each further one lands on a face and a place drawn from the seed, so a near-symmetric
@@ -66,6 +69,8 @@ class ObjectSceneOptions:
             raise ValueError(f"kind must be one of {OBJECT_KINDS}, got {self.kind!r}")
         if self.unique_patches < 1:
             raise ValueError(f"unique_patches must be >= 1, got {self.unique_patches}")
+        if self.unique_patches > 1 and self.kind != "symmetric":
+            raise ValueError("unique_patches: only the symmetric kind carries patches")
         if self.table_contrast is None:
             contrast = 0.0 if self.kind == "symmetric" else 1.0
             object.__setattr__(self, "table_contrast", contrast)
@@ -96,15 +101,17 @@ def _faces(center, size, textures, copies, shades=(1.0, 0.8, 0.9, 0.85, 1.1)):
 def _more_patches(opt: ObjectSceneOptions, textures: list, faces: list[Quad]) -> list[Quad]:
     """The symmetric kind's unique patches after the first: each on one of the four side
     ``faces`` (a place and size drawn from a generator of its own, so the scene's other draws
-    stay as with one patch), 1 mm proud of it, with a texture of its own and the face's copy."""
+    stay as with one patch), proud of it, with a texture of its own and the face's copy."""
     rng = np.random.default_rng([opt.seed, 1])
     patches = []
-    for _ in range(opt.unique_patches - 1):
+    for number in range(opt.unique_patches - 1):
         face = faces[int(rng.integers(4))]
         fw, fh = rng.uniform(0.15, 0.3), rng.uniform(0.15, 0.3)  # of the face's edges
         a, b = rng.uniform(0.05, 0.95 - fw), rng.uniform(0.05, 0.95 - fh)
         u, v = fw * face.edge_u, fh * face.edge_v
-        lift = 1e-3 * face.normal / np.linalg.norm(face.normal)
+        # Each patch proud of the face by its own height (the first one's 1 mm, then 2, 3...
+        # mm): two that overlap never tie in depth (a tie flickered from view to view).
+        lift = (number + 2) * 1e-3 * face.normal
         origin = face.origin + a * face.edge_u + b * face.edge_v + lift
         extent = (float(np.linalg.norm(u)), float(np.linalg.norm(v)))
         textures.append(noise_texture(rng, extent, 200, 1.0))
