@@ -76,6 +76,7 @@ def synthetic_view(num_images: int, num_pairs: int):
         xyz=xyz,
         keypoint_point=keypoint_point,
         starts=np.concatenate([[0], np.cumsum(counts)]),
+        names=tuple(f"IMG_{k + 1:05d}.jpg" for k in range(num_images)),  # in capture order
     )
     # Every keypoint is an observation here, so step 7 (re-localisation) reads the correspondences
     # of every image and re-localises none (each fits its pose): its cost without its RANSACs.

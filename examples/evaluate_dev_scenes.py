@@ -62,11 +62,12 @@ THRESHOLD = 0.8
 # on large models and tries every cut of these 32-40 image scenes at 32 or 96 alike.
 SENSITIVITY = {
     # min_conflict is a share (at most 1): -50 % of it, and -/+50 % of its margin below 1.
-    "min_conflict": (0.7, 0.35, 0.55, 0.85),
+    "min_conflict": (0.6, 0.3, 0.4, 0.8),
     "cell": (0.05, 0.025, 0.075),
     "min_projected": (20, 10, 30),
     "occlusion_margin": (1.1, 1.05, 1.15),
     "pair_cuts": (8, 4, 12),
+    "sequence_breaks": (8, 4, 12),
     "max_depth": (4, 2, 6),
     "conflict_window": (0.06, 0.03, 0.09),
     "max_rounds": (3, 2, 5),
@@ -135,7 +136,12 @@ def cached_scene(cache: Path, kind: str, seed: int, variant: Variant = Variant()
         if record.exists():
             demo = pickle.loads(record.read_bytes())
             if demo.options == options:
-                return demo
+                # The record holds absolute paths: a cache that was moved or renamed must read
+                # its own database, not the one now at the old path.
+                scene = folder / "scene"
+                return dataclasses.replace(
+                    demo, database_path=scene / "database.db", image_path=scene / "images"
+                )
             # Rendered by an older renderer (its options differ, e.g. the symmetric kind's
             # table before session 14): rendered again, never judged as what it is not.
             print(f"{name}: the cached scene is out of date; rendering it again", file=sys.stderr)

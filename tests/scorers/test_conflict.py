@@ -19,7 +19,13 @@ from xdg_filter.scorers.conflict import (
     tree_side,
 )
 from xdg_filter.scorers.model_view import ModelView
-from xdg_filter.scorers.splits import candidate_sides, tree_middle
+from xdg_filter.scorers.splits import (
+    candidate_sides,
+    capture_order,
+    sequence_breaks,
+    sequence_sides,
+    tree_middle,
+)
 
 
 def _inputs(database, images=None) -> ScoringInputs:
@@ -93,6 +99,52 @@ def test_the_candidate_splits_hold_the_ring_half_once_and_no_split_twice():
     tree_only = candidate_sides(16, edges, weights, max_splits=64, pair_cuts=0)
     assert len(tree_only) < len(sides)
     assert candidate_sides(3, np.zeros((0, 2), dtype=np.int64), np.zeros(0), 64, 8) == []
+
+
+def test_the_capture_order_is_the_natural_order_of_the_names():
+    names = ["IMG_10.jpg", "IMG_9.jpg", "IMG_100.jpg", "b/IMG_1.jpg", "a/IMG_2.jpg", "IMG_09.jpg"]
+    order = [names[k] for k in capture_order(names)]
+    assert order == [
+        "IMG_09.jpg",
+        "IMG_9.jpg",
+        "IMG_10.jpg",
+        "IMG_100.jpg",
+        "a/IMG_2.jpg",
+        "b/IMG_1.jpg",
+    ]
+    assert capture_order([]).tolist() == []
+
+
+def test_the_photos_between_two_unused_pairs_of_the_capture_order_are_a_candidate():
+    """A ring of 16 photos taken in order (named shuffled, ordered by name): the pairs of
+    photos taken one after the other are all used but two, (3, 4) and (11, 12), which the
+    model does not use (a fold's seams); the stretch {4..11} between them is a candidate, and
+    so are the two stretches to the end of the order (a capture that does not close a loop)."""
+    rng = np.random.default_rng(0)
+    names = [f"IMG_{k + 1}.jpg" for k in range(16)]
+    rows = rng.permutation(16)  # row r holds photo rows[r]
+    order = capture_order([names[k] for k in rows])
+    assert rows[order].tolist() == list(range(16))
+    node = {int(photo): int(r) for r, photo in enumerate(rows.tolist())}
+    edges = np.array([(node[k], node[(k + 1) % 16]) for k in range(16)])
+    used = np.ones(16)
+    used[[3, 11]] = 0.0  # the seams
+    used[7] = 0.49  # less than half its inliers used: a break too
+    strength = np.full(16, 100.0)
+    strength[7] = 20.0
+    breaks = sequence_breaks(order, edges, used, strength, limit=8)
+    assert [int(rows[order[k]]) for k in breaks] == [3, 7, 11]
+    # At most ``limit``: the strongest pairs first.
+    assert [int(rows[order[k]]) for k in sequence_breaks(order, edges, used, strength, 2)] == [
+        3,
+        11,
+    ]
+    sides = sequence_sides(order, sequence_breaks(order, edges, used, strength, 2))
+    stretches = [sorted(int(rows[r]) for r in np.flatnonzero(s)) for s in sides]
+    assert list(range(4, 12)) in stretches
+    assert list(range(4, 16)) in stretches and list(range(12, 16)) in stretches
+    assert sequence_breaks(order, edges, np.ones(16), strength, 8) == []  # nothing unused
+    assert sequence_breaks(order, edges, used, strength, 0) == []
 
 
 def test_two_weak_edges_in_different_pieces_of_a_graph_have_no_part_between_them():
@@ -212,6 +264,42 @@ def test_the_turntable_folded_unfiltered_maps_correctly_in_one_model_after_the_s
     )
     assert report.one_model, report.summary()
     assert report.models[0].num_reg_images == len(turntable.images)
+
+
+@pytest.mark.slow
+def test_the_near_symmetric_box_on_a_plain_table_is_repaired_by_a_capture_order_split(tmp_path):
+    """No context round the box: its fold lays two half rings of views on each other, and no
+    cut of the camera graph separates them (the doppelganger pairs between the layers weigh
+    as much as the true pairs within). The photos between the fold's two seams in capture
+    order are one layer (measured on seeds 0-9: conflict 0.64-0.70); without that candidate
+    source the scene stays folded (0 of 10 seeds)."""
+    from xdg_filter.demo.build import build_demo, neutralise_pairs, run_mapping
+    from xdg_filter.demo.fold import fold_report
+    from xdg_filter.demo.objects import ObjectSceneOptions
+
+    box = build_demo(tmp_path / "scene", ObjectSceneOptions(kind="symmetric"))
+    inputs = _inputs(box.database_path, box.image_path)
+    reports = {}
+    for label, scorer in (("on", ConflictScorer()), ("off", ConflictScorer(sequence_breaks=0))):
+        scores = scorer.score(inputs).p_match
+        removed = [pid for pid, p in scores.items() if p < 0.8]
+        folder = tmp_path / label
+        folder.mkdir()
+        shutil.copy(box.database_path, folder / "database.db")
+        neutralise_pairs(folder / "database.db", removed)
+        reports[label] = fold_report(
+            run_mapping(folder / "database.db", box.image_path, folder / "sparse"), box
+        )
+        splits = [s for r in scorer.details["rounds"] for s in r["splits"]]
+        if label == "on":
+            assert splits and splits[0]["source"] == "capture order"
+            assert len(set(removed) & set(box.doppelganger_pair_ids)) >= 0.95 * len(
+                box.doppelganger_pair_ids
+            )
+        else:
+            assert splits == []
+    assert reports["on"].one_model, reports["on"].summary()
+    assert reports["off"].folded
 
 
 @pytest.mark.slow

@@ -22,6 +22,16 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    half of a ring of views, which hangs on the rest by a weak link at each end), and the
    ``max_splits`` sweep cuts along the graph's spectral order (:func:`spectral_order`), the
    balanced weak cuts a single tree edge misses when a group hangs on by several weak links.
+   And the **capture order** (:func:`~xdg_filter.scorers.splits.sequence_sides`): the photos
+   in the natural order of their names (the order a camera numbers them), cut where two photos
+   taken one after the other match (a candidate pair) but the model uses less than half of
+   their inliers; each stretch between two such breaks (up to ``sequence_breaks``, the
+   strongest pairs first, and the end of the order) is a candidate. A fold of a ring of views
+   round a near-symmetric object lays two half rings on each other, held by the doppelganger
+   pairs between them, which weigh as much in the camera graph as the true pairs within each:
+   no weak cut separates the two layers, but the photos from one seam of the fold to the other
+   are one layer, and the seams are where consecutive photos stop being used together. A
+   collection in no order gives stretches of unrelated photos, whose conflict stays low.
 3. **Conflict of a split** (Heinly §4.3): a point is *unique to A* when only images of group A
    observe it. For every candidate pair (i in A, j in B), i's unique-to-A points are projected
    into j; those inside j, in a grid cell (``cell`` of the image's longer side) where j
@@ -104,8 +114,11 @@ from xdg_filter.scorers.model_view import ModelView, cell_index
 from xdg_filter.scorers.relocalise import misplaced_images
 from xdg_filter.scorers.splits import (
     candidate_sides,
+    capture_order,
     conductance,
     maximum_spanning_tree,
+    sequence_breaks,
+    sequence_sides,
     spectral_order,
     tree_side,
 )
@@ -120,13 +133,15 @@ class Split:
     conflict: float
     num_pairs: int
     pair_conflicts: dict  # edge index -> conflict of that pair under this split
+    source: str = "camera graph"  # or "capture order" (step 2's sequence candidates)
 
 
 class ConflictScorer:
     """p(match) from conflicting observations between groups of a first reconstruction.
 
-    Settings (see the module docstring): ``min_conflict`` (0.7), ``cell`` (0.05),
-    ``min_projected`` (20), ``max_splits`` (64), ``pair_cuts`` (8), ``max_depth`` (4),
+    Settings (see the module docstring): ``min_conflict`` (0.6), ``cell`` (0.05),
+    ``min_projected`` (20), ``max_splits`` (64), ``pair_cuts`` (8), ``sequence_breaks`` (8;
+    step 2's capture-order candidates, 0 turns them off), ``max_depth`` (4),
     ``conflict_window`` (0.06) and ``keep_across`` (True; step 4),
     ``occlusion_margin`` (1.1), ``max_rounds`` (3), ``relocalise_ratio`` (1.5; step 7),
     ``transfer_error`` (4.0) and ``contradicted_share`` (0.5; step 8, and inside the sides of
@@ -142,7 +157,7 @@ class ConflictScorer:
     def __init__(
         self,
         *,
-        min_conflict: float = 0.7,
+        min_conflict: float = 0.6,
         cell: float = 0.05,
         min_projected: int = 20,
         max_splits: int = 64,
@@ -159,6 +174,7 @@ class ConflictScorer:
         num_threads: int = 1,
         contradicted_inside: bool = True,
         keep_across: bool = True,
+        sequence_breaks: int = 8,
     ):
         if not 0.0 < min_conflict < 1.0:
             raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
@@ -178,12 +194,15 @@ class ConflictScorer:
             raise ValueError(f"transfer_error must be > 0 (or None), got {transfer_error}")
         if not 0.0 < contradicted_share <= 1.0:
             raise ValueError(f"contradicted_share must be in (0, 1], got {contradicted_share}")
+        if sequence_breaks < 0:
+            raise ValueError(f"sequence_breaks must be >= 0, got {sequence_breaks}")
         if num_threads == 0 or num_threads < -1:
             raise ValueError(f"num_threads must be -1 (all cores) or >= 1, got {num_threads}")
         self.relocalise_ratio = relocalise_ratio
         self.transfer_error = transfer_error
         self.contradicted_inside = contradicted_inside
         self.keep_across = keep_across
+        self.sequence_breaks = sequence_breaks
         self.contradicted_share = contradicted_share
         self.pair_rule = pair_rule
         self.split_measure = split_measure
@@ -302,7 +321,10 @@ class ConflictScorer:
             edges = np.array([(x[1], x[2]) for x in inside], dtype=np.int64).reshape(-1, 2)
             matches = [inliers.get(int(q)) for q in pair_ids]  # per edge, for every step
             used, weight = self.pair_usage(view, edges, matches)
-            taken = self.find_splits(view, edges, weight, np.arange(view.num_images), 0, used)
+            inlier_counts = np.array([0 if m is None else len(m) for m in matches], np.float64)
+            taken = self.find_splits(
+                view, edges, weight, np.arange(view.num_images), 0, used, inlier_counts
+            )
             for split in taken:
                 across, values = self.across_scores(view, edges, split, used)
                 for k, value in zip(across.tolist(), values.tolist(), strict=True):
@@ -310,6 +332,7 @@ class ConflictScorer:
                 splits_taken.append(
                     {
                         "images": [len(split.group), len(split.other)],
+                        "source": split.source,
                         "conflict": round(split.conflict, 3),
                         "pairs_across": len(across),
                         "kept_across": int(np.sum(values >= KEEP_THRESHOLD)),
@@ -407,24 +430,44 @@ class ConflictScorer:
         conflicts = [split.pair_conflicts.get(int(k), 0.0) for k in across.tolist()]
         return across, 1.0 - np.asarray(conflicts, dtype=np.float64)
 
-    def find_splits(self, view, edges, weight, rows: np.ndarray, depth: int, used) -> list[Split]:
+    def find_splits(
+        self, view, edges, weight, rows: np.ndarray, depth: int, used, strength=None
+    ) -> list[Split]:
         """The taken splits among image ``rows`` (recursive, see step 4). ``used``: each edge's
-        share of fused inliers, for the p of the pairs across a split (``keep_across``)."""
+        share of fused inliers, for the p of the pairs across a split (``keep_across``);
+        ``strength``: each edge's inliers, to rank the breaks of the capture order (None: all
+        alike)."""
         if depth >= self.max_depth or len(rows) < 4:
             return []
         local = np.full(view.num_images, -1, dtype=np.int64)
         local[rows] = np.arange(len(rows))
-        keep = (local[edges[:, 0]] >= 0) & (local[edges[:, 1]] >= 0) & (weight > 0)
+        among = (local[edges[:, 0]] >= 0) & (local[edges[:, 1]] >= 0)
+        keep = among & (weight > 0)
         sub_edges, sub_weight = local[edges[keep]], weight[keep]
         sides = candidate_sides(len(rows), sub_edges, sub_weight, self.max_splits, self.pair_cuts)
+        sources = ["camera graph"] * len(sides)
+        for side in self.sequence_candidates(
+            view,
+            rows,
+            local[edges[among]],
+            used[among],
+            None if strength is None else strength[among],
+        ):
+            sides.append(side)
+            sources.append("capture order")
+        seen: set[bytes] = set()
         found: list[tuple[Split, np.ndarray]] = []
-        for side in sides:
+        for side, source in zip(sides, sources, strict=True):
             if side.sum() < 2 or (~side).sum() < 2:
                 continue
+            key = (side if side[0] else ~side).tobytes()
+            if key in seen:
+                continue  # a capture-order stretch that the camera graph found too
+            seen.add(key)
             conflict, per_pair = self.split_conflict(view, edges, rows[side], rows[~side])
             if not per_pair or conflict < self.min_conflict:
                 continue
-            split = Split(rows[side], rows[~side], conflict, len(per_pair), per_pair)
+            split = Split(rows[side], rows[~side], conflict, len(per_pair), per_pair, source)
             if self.keep_across:
                 # A fold leaves true pairs across its split that the folded model could not
                 # explain (they stay, and join the groups again in the next mapping); a cut
@@ -441,9 +484,21 @@ class ConflictScorer:
         best = found[weakest_near_best(conflicts, cuts, self.conflict_window)][0]
         return [
             best,
-            *self.find_splits(view, edges, weight, best.group, depth + 1, used),
-            *self.find_splits(view, edges, weight, best.other, depth + 1, used),
+            *self.find_splits(view, edges, weight, best.group, depth + 1, used, strength),
+            *self.find_splits(view, edges, weight, best.other, depth + 1, used, strength),
         ]
+
+    def sequence_candidates(self, view, rows, local_edges, used, strength) -> list[np.ndarray]:
+        """Step 2's capture-order candidates among ``rows`` (local masks): the stretches of
+        the photos' name order between two of its breaks — two photos taken one after the
+        other that match but that the model does not use together, as at a fold's seams."""
+        if self.sequence_breaks == 0 or view.names is None:
+            return []
+        order = capture_order([view.names[r] for r in rows.tolist()])
+        if strength is None:
+            strength = np.ones(len(local_edges))
+        breaks = sequence_breaks(order, local_edges, used, strength, self.sequence_breaks)
+        return sequence_sides(order, breaks) if breaks else []
 
     def split_conflict(self, view: ModelView, edges, group, other) -> tuple[float, dict]:
         """Mean conflict over the candidate pairs across (group, other), and each pair's.

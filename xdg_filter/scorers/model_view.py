@@ -29,6 +29,9 @@ class ModelView:
     # image row -> (num_keypoints, 2) every keypoint's position, read on first use (None: no
     # source, as for a view built from arrays)
     keypoint_source: Callable[[int], np.ndarray] | None = None
+    # Each row's image name (None: unknown, as for a view built from arrays): the capture
+    # order that step 2's sequence candidates follow.
+    names: tuple[str, ...] | None = None
 
     @classmethod
     def from_reconstruction(cls, rec) -> ModelView:
@@ -68,6 +71,7 @@ class ModelView:
             keypoint_source=lambda k: np.array(
                 [q.xy for q in rec.images[int(image_ids[k])].points2D], dtype=np.float64
             ).reshape(-1, 2),
+            names=tuple(rec.images[i].name for i in image_ids.tolist()),
         )
 
     @property

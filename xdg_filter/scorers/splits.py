@@ -1,11 +1,12 @@
 """Candidate splits of a camera graph, on its edge list only (no N x N array): the maximum
 spanning tree and the side of one of its edges (Heinly et al. ECCV 2014 §4.2), the part of the
-tree between two of its edges, and the spectral order whose sweep cuts give balanced weak
-cuts."""
+tree between two of its edges, the spectral order whose sweep cuts give balanced weak cuts,
+and the stretches of the capture order between two of its breaks."""
 
 from __future__ import annotations
 
 import itertools
+import re
 
 import numpy as np
 
@@ -145,3 +146,49 @@ def tree_middle(
     if not middle:
         return None
     return label == middle.pop()
+
+
+def capture_order(names) -> np.ndarray:
+    """Indices of ``names`` in the order the photos were most likely taken: natural order of
+    their names (``IMG_9`` before ``IMG_10``), the order cameras and phones number them."""
+
+    def key(name: str):
+        return [(0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", name)]
+
+    return np.array(sorted(range(len(names)), key=lambda k: (key(names[k]), names[k])), np.int64)
+
+
+def sequence_breaks(
+    order: np.ndarray, edges: np.ndarray, used: np.ndarray, strength: np.ndarray, limit: int
+) -> list[int]:
+    """Positions k of the capture ``order`` (cyclic) where the pair of photos ``order[k]`` and
+    ``order[k + 1]``, taken one after the other, is a candidate pair the model does not use
+    (``used`` below one half): the model puts them apart although they match, as a fold puts
+    the photos at its seam. At most ``limit``, the strongest pairs (``strength``) first.
+    ``edges`` index the nodes that ``order`` lists."""
+    n = len(order)
+    if n < 4 or limit <= 0:
+        return []
+    lookup = {(int(min(a, b)), int(max(a, b))): k for k, (a, b) in enumerate(edges.tolist())}
+    found = []
+    for k in range(n):
+        a, b = int(order[k]), int(order[(k + 1) % n])
+        edge = lookup.get((min(a, b), max(a, b)))
+        if edge is not None and used[edge] < 0.5:
+            found.append((-float(strength[edge]), k))
+    return sorted(k for _, k in sorted(found)[:limit])
+
+
+def sequence_sides(order: np.ndarray, breaks: list[int]) -> list[np.ndarray]:
+    """Boolean masks of the stretches of the cyclic capture ``order`` between two ``breaks``,
+    and between a break and the end of the order (a capture that does not close a loop): the
+    photos from one seam of a fold to the next are one of its layers."""
+    n = len(order)
+    cuts = sorted(set(breaks) | {n - 1})  # the end of the order: the wrap of a loop
+    sides = []
+    for p, q in itertools.combinations(cuts, 2):
+        side = np.zeros(n, dtype=bool)
+        side[order[p + 1 : q + 1]] = True
+        if 0 < side.sum() < n:
+            sides.append(side)
+    return sides
