@@ -70,7 +70,7 @@ def test_a_demo_left_folded_says_whether_that_is_a_known_limit_or_a_bug():
     fold unfiltered, is a bug to report."""
     from xdg_filter.cli_extras import not_repaired_hint
 
-    assert "known limit" in not_repaired_hint("symmetric", False, True)
+    assert "known limit on some seeds" in not_repaired_hint("symmetric", False, True)
     assert "known limit on some seeds" in not_repaired_hint("duplicates", False, True)
     for scene, known, folded in [
         ("street", False, True),
