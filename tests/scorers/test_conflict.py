@@ -491,6 +491,11 @@ def test_the_evidence_line_counts_the_images_explained_better_elsewhere_and_the_
     rounds[0]["splits"] = [{"images": [5, 5], "conflict": 0.9, "pairs_across": 4}]
     rounds[0]["contradicted_inside"] = 2
     assert "1 split(s) cut (2 pair(s) inside their sides contradicted)" in looked_at(details, 10)
+    assert "capture order" not in looked_at(details, 10)
+    rounds[1]["splits"] = [{"images": [3, 3], "conflict": 0.6, "source": "capture order"}]
+    assert "2 split(s) cut, 1 of them along the capture order of the names (2 pair(s)" in (
+        looked_at(details, 10)
+    )
 
 
 def test_a_relocalise_ratio_of_one_or_less_is_refused():

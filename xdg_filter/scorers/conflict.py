@@ -619,6 +619,7 @@ def looked_at(details: dict, num_pairs: int) -> str:
     """One line for the summary: what the scorer looked at, and what it kept unjudged."""
     rounds = details["rounds"]
     cut = sum(len(r["splits"]) for r in rounds)
+    by_order = sum(s.get("source") == "capture order" for r in rounds for s in r["splits"])
     moved = sum(len(r.get("misplaced_images", [])) for r in rounds)
     inside = sum(r.get("contradicted_inside", 0) for r in rounds)
     return (
@@ -626,6 +627,7 @@ def looked_at(details: dict, num_pairs: int) -> str:
         f"first: {rounds[0]['models']} model(s); judged {details['pairs_judged']} of {num_pairs} "
         f"pairs, kept {details['pairs_not_judged_kept']} it could not judge (an image not "
         f"registered, or the two in different models); {cut} split(s) cut"
+        + (f", {by_order} of them along the capture order of the names" if by_order else "")
         + (f" ({inside} pair(s) inside their sides contradicted)" if inside else "")
         + (f", {moved} image(s) explained better elsewhere" if moved else "")
         + (
