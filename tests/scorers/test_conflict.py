@@ -22,6 +22,7 @@ from xdg_filter.scorers.model_view import ModelView
 from xdg_filter.scorers.splits import (
     candidate_sides,
     capture_order,
+    closes_loop,
     sequence_breaks,
     sequence_sides,
     tree_middle,
@@ -118,8 +119,10 @@ def test_the_capture_order_is_the_natural_order_of_the_names():
 def test_the_photos_between_two_unused_pairs_of_the_capture_order_are_a_candidate():
     """A ring of 16 photos taken in order (named shuffled, ordered by name): the pairs of
     photos taken one after the other are all used but two, (3, 4) and (11, 12), which the
-    model does not use (a fold's seams); the stretch {4..11} between them is a candidate, and
-    so are the two stretches to the end of the order (a capture that does not close a loop)."""
+    model does not use (a fold's seams); the stretch {4..11} between them is a candidate. The
+    ring closes (the last photo and the first are a used pair): the end of the order is no
+    seam. Without that pair (a capture that does not close a loop) the two stretches to the
+    end of the order are candidates too."""
     rng = np.random.default_rng(0)
     names = [f"IMG_{k + 1}.jpg" for k in range(16)]
     rows = rng.permutation(16)  # row r holds photo rows[r]
@@ -139,10 +142,21 @@ def test_the_photos_between_two_unused_pairs_of_the_capture_order_are_a_candidat
         3,
         11,
     ]
-    sides = sequence_sides(order, sequence_breaks(order, edges, used, strength, 2))
+    two = sequence_breaks(order, edges, used, strength, 2)
+    assert closes_loop(order, edges, used)
+    sides = sequence_sides(order, two, closes_loop(order, edges, used))
+    stretches = [sorted(int(rows[r]) for r in np.flatnonzero(s)) for s in sides]
+    assert stretches == [list(range(4, 12))]
+    # An open capture: photos 16 and 1 do not match.
+    assert not closes_loop(order, edges[:15], used[:15])
+    sides = sequence_sides(order, two, closed=False)
     stretches = [sorted(int(rows[r]) for r in np.flatnonzero(s)) for s in sides]
     assert list(range(4, 12)) in stretches
     assert list(range(4, 16)) in stretches and list(range(12, 16)) in stretches
+    # A ring whose last pair the model does not use: no loop (and that pair is a break).
+    unused_wrap = used.copy()
+    unused_wrap[15] = 0.0
+    assert not closes_loop(order, edges, unused_wrap)
     assert sequence_breaks(order, edges, np.ones(16), strength, 8) == []  # nothing unused
     assert sequence_breaks(order, edges, used, strength, 0) == []
 

@@ -26,7 +26,8 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    in the natural order of their names (the order a camera numbers them), cut where two photos
    taken one after the other match (a candidate pair) but the model uses less than half of
    their inliers; each stretch between two such breaks (up to ``sequence_breaks``, the
-   strongest pairs first, and the end of the order) is a candidate. A fold of a ring of views
+   strongest pairs first, and the end of the order unless the last photo and the first are
+   a pair the model uses: a ring that closes) is a candidate. A fold of a ring of views
    round a near-symmetric object lays two half rings on each other, held by the doppelganger
    pairs between them, which weigh as much in the camera graph as the true pairs within each:
    no weak cut separates the two layers, but the photos from one seam of the fold to the other
@@ -115,6 +116,7 @@ from xdg_filter.scorers.relocalise import misplaced_images
 from xdg_filter.scorers.splits import (
     candidate_sides,
     capture_order,
+    closes_loop,
     conductance,
     maximum_spanning_tree,
     sequence_breaks,
@@ -498,7 +500,9 @@ class ConflictScorer:
         if strength is None:
             strength = np.ones(len(local_edges))
         breaks = sequence_breaks(order, local_edges, used, strength, self.sequence_breaks)
-        return sequence_sides(order, breaks) if breaks else []
+        if not breaks:
+            return []
+        return sequence_sides(order, breaks, closes_loop(order, local_edges, used))
 
     def split_conflict(self, view: ModelView, edges, group, other) -> tuple[float, dict]:
         """Mean conflict over the candidate pairs across (group, other), and each pair's.

@@ -179,12 +179,25 @@ def sequence_breaks(
     return sorted(k for _, k in sorted(found)[:limit])
 
 
-def sequence_sides(order: np.ndarray, breaks: list[int]) -> list[np.ndarray]:
+def closes_loop(order: np.ndarray, edges: np.ndarray, used: np.ndarray) -> bool:
+    """Whether the last photo of the capture ``order`` and the first are a candidate pair that
+    the model uses (half its inliers or more): a ring of views that closes where it began, so
+    the end of the order is no seam."""
+    if len(order) < 3:
+        return False
+    a, b = int(order[-1]), int(order[0])
+    hit = ((edges[:, 0] == a) & (edges[:, 1] == b)) | ((edges[:, 0] == b) & (edges[:, 1] == a))
+    return bool(np.any(used[hit] >= 0.5))
+
+
+def sequence_sides(order: np.ndarray, breaks: list[int], closed: bool = False) -> list[np.ndarray]:
     """Boolean masks of the stretches of the cyclic capture ``order`` between two ``breaks``,
-    and between a break and the end of the order (a capture that does not close a loop): the
-    photos from one seam of a fold to the next are one of its layers."""
+    and, when the capture does not close a loop (``closed``, :func:`closes_loop`), between a
+    break and the end of the order: the photos from one seam of a fold to the next are one of
+    its layers. In a ring that closes, the end of the order lies inside a layer (the near-
+    symmetric box, seed 9: the stretch to the end took the last photo into the wrong layer)."""
     n = len(order)
-    cuts = sorted(set(breaks) | {n - 1})  # the end of the order: the wrap of a loop
+    cuts = sorted(set(breaks) | (set() if closed else {n - 1}))
     sides = []
     for p, q in itertools.combinations(cuts, 2):
         side = np.zeros(n, dtype=bool)
