@@ -230,6 +230,22 @@ def test_pairs_of_images_outside_every_model_are_kept_and_counted(synthetic):
     assert details["pairs_judged"] == 0 and details["pairs_not_judged_kept"] == len(pairs)
 
 
+def test_a_pair_in_two_models_is_judged_once(synthetic):
+    """pycolmap can make a second model of images the first holds (the near-symmetric box,
+    seed 12: 32 + 4 of 32 images): a pair inside both is one pair judged (the count of pairs
+    kept unjudged went below zero)."""
+    from xdg_filter.scorers.conflict import first_reconstruction
+
+    inputs = _inputs(synthetic.database)
+    pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
+    inliers = _all_inliers(synthetic.database)
+    models, _ = first_reconstruction(synthetic.database, None)
+    _, once = ConflictScorer().score_models(models[:1], pairs, inliers)
+    _, twice = ConflictScorer().score_models([models[0], models[0]], pairs, inliers)
+    assert twice["pairs_judged"] == once["pairs_judged"] > 0
+    assert twice["pairs_not_judged_kept"] == once["pairs_not_judged_kept"] >= 0
+
+
 @pytest.fixture(scope="module")
 def turntable(tmp_path_factory):
     from xdg_filter.demo.build import build_demo

@@ -311,14 +311,14 @@ class ConflictScorer:
         """p(match) for ``pairs`` [(pair_id, image_id1, image_id2)] given pycolmap models (or
         :class:`ModelView` s)."""
         p = {pid: 1.0 for pid, _, _ in pairs}
-        judged, splits_taken, relocated, inside_removed = 0, [], [], 0
+        judged, splits_taken, relocated, inside_removed = set(), [], [], 0
         for rec in models:
             view = rec if isinstance(rec, ModelView) else ModelView.from_reconstruction(rec)
             self._cache: dict = {}
             inside = pairs_inside(view, pairs)
             if not inside:
                 continue
-            judged += len(inside)
+            judged.update(x[0] for x in inside)  # a pair in two models is one pair
             pair_ids = np.array([x[0] for x in inside], dtype=np.int64)
             edges = np.array([(x[1], x[2]) for x in inside], dtype=np.int64).reshape(-1, 2)
             matches = [inliers.get(int(q)) for q in pair_ids]  # per edge, for every step
@@ -362,8 +362,8 @@ class ConflictScorer:
                 )
         details = {
             "models": len(models),
-            "pairs_judged": judged,
-            "pairs_not_judged_kept": len(pairs) - judged,
+            "pairs_judged": len(judged),
+            "pairs_not_judged_kept": len(pairs) - len(judged),
             "splits": splits_taken,
             "misplaced_images": relocated,
             "contradicted_inside": inside_removed,
