@@ -2,7 +2,7 @@
 
     python benchmarks/bench_conflict.py                          # 10,000 images, 1,000,000 pairs
     python benchmarks/bench_conflict.py --images 1000 --pairs 100000          # a tenth
-    python benchmarks/bench_conflict.py --baseline     # and each size without the pair cuts
+    python benchmarks/bench_conflict.py --baseline     # and without pair cuts, capture order
 
 pycolmap cannot map 10,000 images on a 2-core machine in a benchmark's time (its synthetic
 dataset generator alone took 103 s for 1,000 images), so the scorer's own part is measured on a
@@ -94,9 +94,16 @@ def synthetic_view(num_images: int, num_pairs: int):
     return view, pairs, inliers
 
 
-# The search without the parts between two tree edges (``pair_cuts=0``): the baseline that
-# shows what those candidates cost, in the same run.
-SEARCHES = {"default": {}, "without pair cuts": {"pair_cuts": 0}}
+# The search without the parts between two tree edges (``pair_cuts=0``) and without the
+# capture-order candidates (``sequence_breaks=0``): the baselines that show what those
+# candidates cost, in the same run. (The walk is named in capture order and its model uses
+# every pair of consecutive photos: the capture order finds no break, so what it costs here is
+# the look for one — the name sort and a pass over the pairs per search.)
+SEARCHES = {
+    "default": {},
+    "without pair cuts": {"pair_cuts": 0},
+    "without capture order": {"sequence_breaks": 0},
+}
 
 
 def measure(num_images: int, num_pairs: int, search: str) -> dict:
@@ -135,7 +142,7 @@ def main() -> int:
     parser.add_argument(
         "--baseline",
         action="store_true",
-        help="also run each size without the pair cuts (the search before them)",
+        help="also run each size without the pair cuts and without the capture order",
     )
     parser.add_argument("--child", choices=list(SEARCHES), help=argparse.SUPPRESS)
     args = parser.parse_args()
