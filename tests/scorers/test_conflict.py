@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import shutil
+import sqlite3
 
 import numpy as np
 import pytest
@@ -302,7 +303,8 @@ def test_the_near_symmetric_box_on_a_plain_table_is_repaired_by_a_capture_order_
     cut of the camera graph separates them (the doppelganger pairs between the layers weigh
     as much as the true pairs within). The photos between the fold's two seams in capture
     order are one layer (measured on seeds 0-9: conflict 0.64-0.70); without that candidate
-    source the scene stays folded (0 of 10 seeds)."""
+    source the scene stays folded (0 of 10 seeds). With the photos' names shuffled the
+    capture order is no evidence: the scores are those without it."""
     from xdg_filter.demo.build import build_demo, neutralise_pairs, run_mapping
     from xdg_filter.demo.fold import fold_report
     from xdg_filter.demo.objects import ObjectSceneOptions
@@ -330,6 +332,27 @@ def test_the_near_symmetric_box_on_a_plain_table_is_repaired_by_a_capture_order_
             assert splits == []
     assert reports["on"].one_model, reports["on"].summary()
     assert reports["off"].folded
+    # Photos named in no order of capture (the same database, its names shuffled): the capture
+    # order is then no evidence, and it changes nothing — the scores are those without it.
+    shuffled = tmp_path / "shuffled.db"
+    shutil.copy(box.database_path, shuffled)
+    connection = sqlite3.connect(shuffled)
+    ids = [row[0] for row in connection.execute("SELECT image_id FROM images")]
+    order = np.random.default_rng(7).permutation(len(ids))
+    with connection:
+        for image_id in ids:
+            connection.execute(
+                "UPDATE images SET name = ? WHERE image_id = ?", (f"_{image_id}", image_id)
+            )
+        for image_id, k in zip(ids, order.tolist(), strict=True):
+            connection.execute(
+                "UPDATE images SET name = ? WHERE image_id = ?", (f"photo_{k:03d}.png", image_id)
+            )
+    connection.close()
+    named = _inputs(shuffled)
+    on, off = ConflictScorer(), ConflictScorer(sequence_breaks=0)
+    assert on.score(named).p_match == off.score(named).p_match
+    assert all(s["source"] == "camera graph" for r in on.details["rounds"] for s in r["splits"])
 
 
 @pytest.mark.slow
