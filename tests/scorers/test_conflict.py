@@ -158,6 +158,9 @@ def test_the_photos_between_two_unused_pairs_of_the_capture_order_are_a_candidat
     unused_wrap = used.copy()
     unused_wrap[15] = 0.0
     assert not closes_loop(order, edges, unused_wrap)
+    # Too few photos for a ring, or no candidate pair at all: no loop.
+    assert not closes_loop(order[:2], edges, used)
+    assert not closes_loop(order, np.zeros((0, 2), dtype=np.int64), np.zeros(0))
     assert sequence_breaks(order, edges, np.ones(16), strength, 8) == []  # nothing unused
     assert sequence_breaks(order, edges, used, strength, 0) == []
 
