@@ -482,24 +482,21 @@ def test_the_correct_model_contradicts_the_doppelganger_pairs_and_no_true_pair(
     assert below >= 0.95 * len(doppelgangers)
 
 
-@pytest.mark.slow
-def test_an_image_moved_to_its_twins_place_is_found_and_nothing_else(turntable, turntable_known):
-    """Re-localisation against the finished model (step 7): in the correct model of the
-    turntable (mapped without its doppelganger pairs) no image is explained better elsewhere;
-    one image moved to its twin's place (the half turn, in the model's frame) is, alone."""
+def _moved_to_its_twins_place(turntable, rec):
+    """The turntable's correct model with one image of copy A moved to its twin's place (the
+    half turn, in the model's frame), observing nothing there; and every verified pair of the
+    model's images: (view, moved row, pairs [(pair_id, row1, row2)], inliers)."""
     from xdg_filter.demo.fold import similarity_from_poses
-    from xdg_filter.scorers.relocalise import misplaced_images
 
-    rec = turntable_known
     view = ModelView.from_reconstruction(rec)
     inputs = _inputs(turntable.database_path)  # every verified pair, the doppelgangers too
     inliers = _all_inliers(turntable.database_path)
     row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
-    inside = [c for c in inputs.candidates if c.image_id1 in row and c.image_id2 in row]
-    edges = np.array([(row[c.image_id1], row[c.image_id2]) for c in inside])
-    matches = [inliers.get(c.pair_id) for c in inside]
-    assert misplaced_images(view, edges, matches, ratio=1.5) == []
-
+    pairs = [
+        (c.pair_id, row[c.image_id1], row[c.image_id2])
+        for c in inputs.candidates
+        if c.image_id1 in row and c.image_id2 in row
+    ]
     # The twin transform x -> R x + t of the world, in the model's frame.
     names = [rec.images[int(i)].name for i in view.image_ids]
     truth = [turntable.images[n] for n in names]
@@ -518,9 +515,66 @@ def test_an_image_moved_to_its_twins_place_is_found_and_nothing_else(turntable, 
     view.cam_from_world[moved] = np.hstack([twin, (pose[:, 3] - twin @ t_model)[:, None]])
     # Registered there, it would observe none of the points it observes at its true place.
     view.keypoint_point[moved] = np.full_like(view.keypoint_point[moved], -1)
+    return view, moved, pairs, inliers
+
+
+@pytest.mark.slow
+def test_an_image_moved_to_its_twins_place_is_found_and_nothing_else(turntable, turntable_known):
+    """Re-localisation against the finished model (step 7): in the correct model of the
+    turntable (mapped without its doppelganger pairs) no image is explained better elsewhere;
+    one image moved to its twin's place (the half turn, in the model's frame) is, alone, and
+    its true pairs fit the better pose while its doppelganger pairs do not."""
+    from xdg_filter.scorers.relocalise import misplaced_images
+
+    view = ModelView.from_reconstruction(turntable_known)
+    _, _, pairs, inliers = _moved_to_its_twins_place(turntable, turntable_known)
+    edges = np.array([(a, b) for _, a, b in pairs])
+    matches = [inliers.get(pid) for pid, _, _ in pairs]
+    assert misplaced_images(view, edges, matches, ratio=1.5) == []
+
+    view, moved, _, _ = _moved_to_its_twins_place(turntable, turntable_known)
     found = misplaced_images(view, edges, matches, ratio=1.5)
     assert [f.row for f in found] == [moved]
     assert found[0].elsewhere >= 1.5 * found[0].support
+    true_share = {q.pair_id: q.true_inlier_ratio for q in turntable.pairs}
+    ids = [pairs[k][0] for k in found[0].edges.tolist()]
+    fits = dict(zip(ids, found[0].fits.tolist(), strict=True))
+    true_ids = [q for q in ids if true_share[q] >= 0.8]
+    doppelgangers = [q for q in ids if true_share[q] < 0.5]
+    assert true_ids and doppelgangers
+    assert sum(fits[q] for q in true_ids) >= 0.8 * len(true_ids)
+    assert not any(fits[q] for q in doppelgangers)
+
+
+@pytest.mark.slow
+def test_a_misplaced_image_gets_back_the_set_aside_pairs_that_fit_its_better_place(
+    turntable, turntable_known
+):
+    """Step 7 reads the pairs an earlier round set aside too: the true pairs of an image at its
+    twin's place that a round removed come back (``restored_pair_ids``), its doppelganger pairs
+    do not, and the pairs still alive are scored as before."""
+    view, moved, pairs, inliers = _moved_to_its_twins_place(turntable, turntable_known)
+    true_share = {q.pair_id: q.true_inlier_ratio for q in turntable.pairs}
+    ids = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
+    by_id = [(pid, int(view.image_ids[a]), int(view.image_ids[b])) for pid, a, b in pairs]
+    mine = [x for x in by_id if moved in (ids[x[1]], ids[x[2]])]
+    aside = [x for x in mine if true_share[x[0]] >= 0.8] + [
+        x for x in mine if true_share[x[0]] < 0.5
+    ][:3]
+    alive = [x for x in by_id if x not in aside]
+    scorer = ConflictScorer(min_conflict=0.99)  # no split: step 7 alone
+    p, details = scorer.score_models([view], alive, inliers, aside)
+    assert [m["image_id"] for m in details["misplaced_images"]] == [int(view.image_ids[moved])]
+    restored = set(details["restored_pair_ids"])
+    back = [x[0] for x in aside if true_share[x[0]] >= 0.8]
+    assert len(restored & set(back)) >= 0.8 * len(back)
+    assert not restored - set(back)  # no doppelganger pair comes back
+    assert details["misplaced_images"][0]["pairs_restored"] == len(restored)
+    assert set(p) == {x[0] for x in alive}  # set-aside pairs get no score, only a way back
+
+    # Without the set-aside pairs nothing can come back.
+    _, without = scorer.score_models([view], alive, inliers)
+    assert without["restored_pair_ids"] == []
 
 
 def test_the_evidence_line_counts_the_images_explained_better_elsewhere_and_the_pairs_inside():
@@ -537,6 +591,10 @@ def test_the_evidence_line_counts_the_images_explained_better_elsewhere_and_the_
         "pairs_not_judged_kept": 1,
     }
     assert "1 image(s) explained better elsewhere" in looked_at(details, 10)
+    assert "came back" not in looked_at(details, 10)
+    rounds[1]["restored"] = 2
+    assert "elsewhere (2 set-aside pair(s) fit there and came back)" in looked_at(details, 10)
+    del rounds[1]["restored"]
     assert "contradicts" not in looked_at(details, 10)
     details["contradicted"] = 3
     assert "3 pair(s) the last model contradicts" in looked_at(details, 10)

@@ -78,14 +78,19 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    between two images of one side stayed for the next mapping, which could fold again on
    them.) ``contradicted_inside=False`` turns it off.
 6. **Rounds**: the pairs below tau are set aside (DEGENERATE) in the private copy, which is
-   mapped again, up to ``max_rounds`` times, until a round removes nothing: a fold joined
-   through several groups comes apart one layer per round (duplicates seed 0 needed two).
+   mapped again, up to ``max_rounds`` times, until a round removes nothing and brings nothing
+   back (step 7): a fold joined through several groups comes apart one layer per round
+   (duplicates seed 0 needed two).
 7. **One image folded alone** (:mod:`xdg_filter.scorers.relocalise`), which no split can show
    (a side needs two images, and one image's points are all shared): each image is
-   re-localised against the finished model from its pairs' 2D-3D correspondences; when a pose
-   elsewhere has at least ``relocalise_ratio`` times the support of the registered one, the
-   image's pairs get ``p = 1 - u`` as across a split (the pairs that placed it go, the unused
-   pairs that fit the better pose stay). ``relocalise_ratio=None`` turns it off.
+   re-localised against the finished model from its pairs' 2D-3D correspondences — every
+   candidate pair of it, those an earlier round set aside too (a true pair that a fold's split
+   removed is still evidence of where the image belongs); when a pose elsewhere has at least
+   ``relocalise_ratio`` times the support of the registered one, the pairs that fit the better
+   pose (at least ``contradicted_share`` of their correspondences within its 12 px) stay, and
+   come back when set aside (the next round maps a fresh copy without them set aside), and
+   its other pairs get ``p = 1 - u`` as across a split (the pairs that placed it go).
+   ``relocalise_ratio=None`` turns it off.
 8. **What the last model contradicts** (:mod:`xdg_filter.scorers.consistency`): the last
    mapping, once the rounds stop, is the scorer's best view of the scene. For each remaining
    pair of two images in one model, each inlier whose keypoint in one image is a 3D point is
@@ -282,13 +287,22 @@ class ConflictScorer:
                     for m in models
                 ]
                 alive = [pair for pair in pairs if p[pair[0]] >= KEEP_THRESHOLD]
-                scores, found = self.score_models(views, alive, inliers)
+                aside = [pair for pair in pairs if p[pair[0]] < KEEP_THRESHOLD]
+                scores, found = self.score_models(views, alive, inliers, aside)
+                restored = found.pop("restored_pair_ids", [])
                 newly = [pid for pid, v in scores.items() if v < KEEP_THRESHOLD]
                 for pid, v in scores.items():
                     p[pid] = min(p[pid], v)
-                details["rounds"].append({**found, "removed": len(newly)})
-                if not newly:
+                for pid in restored:  # set aside by an earlier round, true pairs after all
+                    p[pid] = 1.0
+                details["rounds"].append(
+                    {**found, "removed": len(newly), "restored": len(restored)}
+                )
+                if not newly and not restored:
                     break
+                if restored:  # a fresh copy: the set-aside pairs' geometries are gone in ours
+                    copy_database(Path(database), copy)
+                    newly = [pid for pid, _, _ in pairs if p[pid] < KEEP_THRESHOLD]
                 set_aside(copy, newly)
                 pause_point("conflict-next-round")  # a test interrupts here: a copy edited
         if self.transfer_error is not None:
@@ -307,11 +321,16 @@ class ConflictScorer:
         details["mapping_seconds"] = round(details["mapping_seconds"], 3)
         return p, details
 
-    def score_models(self, models, pairs, inliers) -> tuple[dict[int, float], dict]:
+    def score_models(
+        self, models, pairs, inliers, set_aside_pairs=()
+    ) -> tuple[dict[int, float], dict]:
         """p(match) for ``pairs`` [(pair_id, image_id1, image_id2)] given pycolmap models (or
-        :class:`ModelView` s)."""
+        :class:`ModelView` s). ``set_aside_pairs``: the pairs an earlier round removed; only
+        step 7 reads them (evidence of where an image belongs), and ``details`` lists in
+        ``restored_pair_ids`` those of them that fit a misplaced image's better pose."""
         p = {pid: 1.0 for pid, _, _ in pairs}
         judged, splits_taken, relocated, inside_removed = set(), [], [], 0
+        restored: set[int] = set()
         for rec in models:
             view = rec if isinstance(rec, ModelView) else ModelView.from_reconstruction(rec)
             self._cache: dict = {}
@@ -348,16 +367,40 @@ class ConflictScorer:
                 inside_removed += sum(value < KEEP_THRESHOLD for _, value in found)
             if self.relocalise_ratio is None:
                 continue
-            for found in misplaced_images(view, edges, matches, self.relocalise_ratio):
-                # One image folded alone (step 7): its pairs as across a split of its own.
-                for k in found.edges.tolist():
-                    p[int(pair_ids[k])] = min(p[int(pair_ids[k])], float(1.0 - used[k]))
+            # Step 7 reads every pair of the model's images, the set-aside ones too (edges
+            # from len(inside) on: they have no p of this round, only a way back).
+            every = inside + pairs_inside(view, set_aside_pairs)
+            every_ids = [x[0] for x in every]
+            every_edges = np.array([(x[1], x[2]) for x in every], dtype=np.int64).reshape(-1, 2)
+            every_matches = matches + [inliers.get(int(x[0])) for x in every[len(inside) :]]
+            for found in misplaced_images(
+                view,
+                every_edges,
+                every_matches,
+                self.relocalise_ratio,
+                fit_share=self.contradicted_share,
+            ):
+                # One image folded alone (step 7): the pairs that hold it at its better place
+                # stay (or come back), the others go as across a split of its own.
+                back = 0
+                for k, fits in zip(found.edges.tolist(), found.fits.tolist(), strict=True):
+                    pid = int(every_ids[k])
+                    if k >= len(inside):  # set aside by an earlier round
+                        if fits:
+                            restored.add(pid)
+                            back += 1
+                    elif fits:
+                        p[pid] = 1.0
+                    else:
+                        p[pid] = min(p[pid], float(1.0 - used[k]))
                 relocated.append(
                     {
                         "image_id": int(view.image_ids[found.row]),
                         "support": found.support,
                         "elsewhere": found.elsewhere,
                         "pairs": len(found.edges),
+                        "pairs_fitting": int(found.fits.sum()),
+                        "pairs_restored": back,
                     }
                 )
         details = {
@@ -367,6 +410,7 @@ class ConflictScorer:
             "splits": splits_taken,
             "misplaced_images": relocated,
             "contradicted_inside": inside_removed,
+            "restored_pair_ids": sorted(restored),
         }
         return p, details
 
@@ -625,6 +669,7 @@ def looked_at(details: dict, num_pairs: int) -> str:
     cut = sum(len(r["splits"]) for r in rounds)
     by_order = sum(s.get("source") == "capture order" for r in rounds for s in r["splits"])
     moved = sum(len(r.get("misplaced_images", [])) for r in rounds)
+    back = sum(r.get("restored", 0) for r in rounds)
     inside = sum(r.get("contradicted_inside", 0) for r in rounds)
     return (
         f"{len(rounds)} mapping round(s) of a private copy ({details['mapping_seconds']:.0f} s), "
@@ -634,6 +679,7 @@ def looked_at(details: dict, num_pairs: int) -> str:
         + (f", {by_order} of them along the capture order of the names" if by_order else "")
         + (f" ({inside} pair(s) inside their sides contradicted)" if inside else "")
         + (f", {moved} image(s) explained better elsewhere" if moved else "")
+        + (f" ({back} set-aside pair(s) fit there and came back)" if back else "")
         + (
             f", {details['contradicted']} pair(s) the last model contradicts"
             if details.get("contradicted")

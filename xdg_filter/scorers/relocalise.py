@@ -18,6 +18,13 @@ pose back (support equal to within a few correspondences), so no distance thresh
 Only an image whose own observations are at most ``1 / (1 + ratio)`` of its correspondences can
 pass, so only those are re-localised, and only their keypoint positions are read (cheap on
 large models).
+
+The pairs given may include pairs an earlier round set aside (the conflict scorer passes every
+candidate pair): a true pair of the image that a fold's split removed is still evidence of where
+the image belongs. Each of the image's pairs is then told apart by the better pose
+(:attr:`Relocated.fits`): most of its correspondences reprojected within ``max_error`` there
+(the pairs that hold the image at its better place) or not (the pairs that placed it where it
+is).
 """
 
 from __future__ import annotations
@@ -36,6 +43,12 @@ class Relocated:
     support: int  # correspondences within max_error at the registered pose
     elsewhere: int  # at the best pose LO-RANSAC finds
     edges: np.ndarray  # indices of the image's edges (its candidate pairs in the model)
+    # Per entry of ``edges``: at least ``MIN_FIT`` of the pair's correspondences and at least
+    # ``fit_share`` of them reprojected within ``max_error`` at the better pose.
+    fits: np.ndarray | None = None
+
+
+MIN_FIT = 15  # correspondences a pair needs for a verdict at the better pose (step 8's minimum)
 
 
 def incident_edges(num_images: int, edges: np.ndarray) -> list[np.ndarray]:
@@ -92,6 +105,37 @@ def support(view: ModelView, row: int, xy: np.ndarray, xyz: np.ndarray, max_erro
     return int(np.sum(np.nan_to_num(error, nan=np.inf) <= max_error))
 
 
+def pairs_fitting(
+    view: ModelView,
+    row: int,
+    edges: np.ndarray,
+    matches: list,
+    incident: np.ndarray,
+    cam_from_world: np.ndarray,
+    max_error: float,
+    fit_share: float,
+) -> np.ndarray:
+    """Per entry of ``incident`` (edge indices of ``row``): do at least ``MIN_FIT`` of the
+    pair's correspondences, and at least ``fit_share`` of them, reproject within ``max_error``
+    pixels of ``row``'s keypoint when ``row`` stands at ``cam_from_world`` (3 x 4)?"""
+    mine, points, owner = carried_inliers(view, row, edges, matches, incident)
+    fits = np.zeros(len(incident), dtype=bool)
+    if len(points) == 0:
+        return fits
+    keypoints = np.asarray(view.keypoint_source(row), dtype=np.float64).reshape(-1, 2)
+    cam = view.xyz[points] @ cam_from_world[:, :3].T + cam_from_world[:, 3]
+    xy = np.full((len(points), 2), np.nan)
+    front = cam[:, 2] > 1e-6
+    if front.any():
+        xy[front] = np.asarray(view.cameras[row].img_from_cam(cam[front]), dtype=np.float64)
+    error = np.nan_to_num(np.linalg.norm(xy - keypoints[mine], axis=1), nan=np.inf)
+    position = {int(k): n for n, k in enumerate(incident.tolist())}
+    slot = np.array([position[int(k)] for k in owner.tolist()], dtype=np.int64)
+    total = np.bincount(slot, minlength=len(incident))
+    within = np.bincount(slot, weights=error <= max_error, minlength=len(incident))
+    return (total >= MIN_FIT) & (within >= fit_share * np.maximum(total, 1))
+
+
 def misplaced_images(
     view: ModelView,
     edges: np.ndarray,
@@ -99,10 +143,12 @@ def misplaced_images(
     ratio: float,
     max_error: float = 12.0,
     min_inliers: int = 30,
+    fit_share: float = 0.5,
 ) -> list[Relocated]:
     """The images the finished model explains at least ``ratio`` times better elsewhere, by at
     least ``min_inliers`` correspondences there (the mapper's ``abs_pose_min_num_inliers``: the
-    least it registers an image on)."""
+    least it registers an image on); each with its pairs that fit the better pose (at least
+    ``fit_share`` of their correspondences)."""
     import pycolmap
 
     if view.keypoint_source is None:
@@ -129,5 +175,9 @@ def misplaced_images(
             continue
         elsewhere = int(result["num_inliers"])
         if elsewhere >= max(ratio * here, min_inliers):
-            found.append(Relocated(row, len(pairs), here, elsewhere, incident[row]))
+            pose = np.asarray(result["cam_from_world"].matrix(), dtype=np.float64)
+            fits = pairs_fitting(
+                view, row, edges, matches, incident[row], pose, max_error, fit_share
+            )
+            found.append(Relocated(row, len(pairs), here, elsewhere, incident[row], fits))
     return found
