@@ -55,8 +55,8 @@ def demo_command(folder, seed, scene_name, known_answer, report_dir, as_json, qu
     the weight-free default of --scorer auto (the conflict scorer: no weights, no GPU; it maps
     a private copy to judge) removes the doppelganger pairs and the filtered database maps
     correctly. --scene turntable, duplicates or symmetric renders a tabletop object instead
-    (the duplicates stay folded on some seeds, the near-symmetric box on its plain table on
-    one seed of the twenty tried). Exits 1 if the filter did not repair the fold.
+    (the duplicates stay folded on about one seed in three, the near-symmetric box on its
+    plain table on two seeds of the 23 tried). Exits 1 if the filter did not repair the fold.
     About a minute on 2 CPU cores (the tabletop scenes: two to three).
     """
     import tempfile
@@ -163,7 +163,7 @@ def not_repaired_hint(scene_name: str, known_answer: bool, folded_unfiltered: bo
         )
     if scene_name == "duplicates":
         return (
-            "a known limit on some seeds: the weight-free scorer repairs about half of the "
+            "a known limit on some seeds: the weight-free scorer repairs about two thirds of the "
             "duplicated boxes (README, Status and limits)"
         )
     return "please report this"
