@@ -612,6 +612,34 @@ def test_the_evidence_line_counts_the_images_explained_better_elsewhere_and_the_
     )
 
 
+def test_a_write_to_the_users_database_between_two_copies_is_refused(synthetic, tmp_path):
+    """A round that brings set-aside pairs back copies the user's database again: when
+    another process wrote to it since the first copy (its file, or its write-ahead log), the
+    scorer refuses (exit 14: the database changed) rather than score two states."""
+    from xdg_filter.errors import DatabaseChanged, ExitCode
+    from xdg_filter.scorers.conflict import check_source_unchanged, source_stamp
+
+    database = tmp_path / "database.db"
+    shutil.copy(synthetic.database, database)
+    stamp = source_stamp(database)
+    check_source_unchanged(database, stamp)  # nothing wrote: nothing to say
+    conn = sqlite3.connect(database)
+    conn.execute("PRAGMA journal_mode=WAL")
+    conn.close()
+    stamp = source_stamp(database)
+    conn = sqlite3.connect(database)  # another tool's write, still in the -wal file
+    try:
+        conn.execute("PRAGMA wal_autocheckpoint=0")
+        conn.execute("CREATE TABLE another_tool (x INTEGER)")
+        conn.commit()
+        assert database.with_name(database.name + "-wal").stat().st_size > 0
+        with pytest.raises(DatabaseChanged, match="another process wrote to the database"):
+            check_source_unchanged(database, stamp)
+    finally:
+        conn.close()
+    assert DatabaseChanged.code == ExitCode.DATABASE_CHANGED
+
+
 def test_a_relocalise_ratio_of_one_or_less_is_refused():
     with pytest.raises(ValueError, match="relocalise_ratio must be > 1"):
         ConflictScorer(relocalise_ratio=1.0)

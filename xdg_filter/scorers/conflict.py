@@ -268,6 +268,7 @@ class ConflictScorer:
             from xdg_filter.colmap.mapping import copy_database
 
             copy_database(Path(database), copy)  # our sqlite connection is closed again here
+            stamp = source_stamp(Path(database))
             for index in range(self.max_rounds):
                 if index == 0 and first is not None:
                     models, seconds = first
@@ -302,6 +303,7 @@ class ConflictScorer:
                     break
                 if restored:  # a fresh copy: the set-aside pairs' geometries are gone in ours
                     copy_database(Path(database), copy)
+                    check_source_unchanged(Path(database), stamp)  # the same as first copied
                     newly = [pid for pid, _, _ in pairs if p[pid] < KEEP_THRESHOLD]
                 set_aside(copy, newly)
                 pause_point("conflict-next-round")  # a test interrupts here: a copy edited
@@ -707,6 +709,27 @@ def reconstruct(
         progress=True,
     )
     return [pycolmap.Reconstruction(str(m.path)) for m in result.models], result.seconds
+
+
+def source_stamp(database: Path) -> tuple:
+    """What changes when another process writes ``database``: its file's stamp and its
+    write-ahead log's (a WAL database's writes reach the main file only at a checkpoint)."""
+    from xdg_filter.colmap.sqlite_files import FileStamp
+
+    wal = database.with_name(database.name + "-wal")
+    return FileStamp.of(database), FileStamp.of(wal) if wal.exists() else None
+
+
+def check_source_unchanged(database: Path, stamp: tuple) -> None:
+    """Refuse to go on when ``database`` changed since ``stamp`` (:func:`source_stamp`): a
+    round that copies it again would score a state the first rounds never saw."""
+    from xdg_filter.errors import DatabaseChanged
+
+    if source_stamp(database) != stamp:
+        raise DatabaseChanged(
+            f"{database}: another process wrote to the database while the conflict scorer "
+            "mapped its private copies; nothing was edited. Run again when it is done"
+        )
 
 
 def set_aside(database: Path, pair_ids: list[int]) -> None:
