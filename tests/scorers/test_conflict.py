@@ -616,17 +616,18 @@ def test_a_write_to_the_users_database_between_two_copies_is_refused(synthetic, 
     """A round that brings set-aside pairs back copies the user's database again: when
     another process wrote to it since the first copy (its file, or its write-ahead log), the
     scorer refuses (exit 14: the database changed) rather than score two states."""
+    from xdg_filter.colmap.sqlite_files import check_database_unchanged, database_stamp
     from xdg_filter.errors import DatabaseChanged, ExitCode
-    from xdg_filter.scorers.conflict import check_source_unchanged, source_stamp
 
+    doing = "the conflict scorer mapped its private copies"
     database = tmp_path / "database.db"
     shutil.copy(synthetic.database, database)
-    stamp = source_stamp(database)
-    check_source_unchanged(database, stamp)  # nothing wrote: nothing to say
+    stamp = database_stamp(database)
+    check_database_unchanged(database, stamp, doing)  # nothing wrote: nothing to say
     conn = sqlite3.connect(database)
     conn.execute("PRAGMA journal_mode=WAL")
     conn.close()
-    stamp = source_stamp(database)
+    stamp = database_stamp(database)
     conn = sqlite3.connect(database)  # another tool's write, still in the -wal file
     try:
         conn.execute("PRAGMA wal_autocheckpoint=0")
@@ -634,7 +635,7 @@ def test_a_write_to_the_users_database_between_two_copies_is_refused(synthetic, 
         conn.commit()
         assert database.with_name(database.name + "-wal").stat().st_size > 0
         with pytest.raises(DatabaseChanged, match="another process wrote to the database"):
-            check_source_unchanged(database, stamp)
+            check_database_unchanged(database, stamp, doing)
     finally:
         conn.close()
     assert DatabaseChanged.code == ExitCode.DATABASE_CHANGED

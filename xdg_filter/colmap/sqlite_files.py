@@ -173,6 +173,24 @@ class FileStamp(NamedTuple):
         return cls(st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
 
 
+def database_stamp(path: Path) -> tuple[FileStamp, FileStamp | None]:
+    """What changes when another process writes the database at ``path``: the main file's
+    stamp and its write-ahead log's (a WAL database's writes reach the main file only at a
+    checkpoint)."""
+    wal = path.with_name(path.name + "-wal")
+    return FileStamp.of(path), FileStamp.of(wal) if wal.exists() else None
+
+
+def check_database_unchanged(path: Path, stamp: tuple, doing: str) -> None:
+    """Raise :class:`DatabaseChanged` when the database at ``path`` is no longer ``stamp``
+    (:func:`database_stamp`); ``doing`` says what this run was doing meanwhile."""
+    if database_stamp(path) != stamp:
+        raise DatabaseChanged(
+            f"{path}: another process wrote to the database while {doing}; nothing was "
+            "edited. Run again when it is done"
+        )
+
+
 @dataclass
 class Reader:
     """An open connection and how it reads: directly, as a checked snapshot, or from a copy."""

@@ -266,9 +266,10 @@ class ConflictScorer:
         with tempfile.TemporaryDirectory(prefix="xdg-conflict-") as scratch:
             copy = Path(scratch) / "database.db"
             from xdg_filter.colmap.mapping import copy_database
+            from xdg_filter.colmap.sqlite_files import check_database_unchanged, database_stamp
 
             copy_database(Path(database), copy)  # our sqlite connection is closed again here
-            stamp = source_stamp(Path(database))
+            stamp = database_stamp(Path(database))
             for index in range(self.max_rounds):
                 if index == 0 and first is not None:
                     models, seconds = first
@@ -303,7 +304,10 @@ class ConflictScorer:
                     break
                 if restored:  # a fresh copy: the set-aside pairs' geometries are gone in ours
                     copy_database(Path(database), copy)
-                    check_source_unchanged(Path(database), stamp)  # the same as first copied
+                    # The same state as first copied, or the rounds would mix two.
+                    check_database_unchanged(
+                        Path(database), stamp, "the conflict scorer mapped its private copies"
+                    )
                     newly = [pid for pid, _, _ in pairs if p[pid] < KEEP_THRESHOLD]
                 set_aside(copy, newly)
                 pause_point("conflict-next-round")  # a test interrupts here: a copy edited
@@ -371,10 +375,12 @@ class ConflictScorer:
                 continue
             # Step 7 reads every pair of the model's images, the set-aside ones too (edges
             # from len(inside) on: they have no p of this round, only a way back).
-            every = inside + pairs_inside(view, set_aside_pairs)
-            every_ids = [x[0] for x in every]
-            every_edges = np.array([(x[1], x[2]) for x in every], dtype=np.int64).reshape(-1, 2)
-            every_matches = matches + [inliers.get(int(x[0])) for x in every[len(inside) :]]
+            aside = pairs_inside(view, set_aside_pairs)
+            every_ids = [x[0] for x in inside + aside]
+            every_edges = np.concatenate(
+                [edges, np.array([(x[1], x[2]) for x in aside], dtype=np.int64).reshape(-1, 2)]
+            )
+            every_matches = matches + [inliers.get(int(x[0])) for x in aside]
             for found in misplaced_images(
                 view,
                 every_edges,
@@ -709,27 +715,6 @@ def reconstruct(
         progress=True,
     )
     return [pycolmap.Reconstruction(str(m.path)) for m in result.models], result.seconds
-
-
-def source_stamp(database: Path) -> tuple:
-    """What changes when another process writes ``database``: its file's stamp and its
-    write-ahead log's (a WAL database's writes reach the main file only at a checkpoint)."""
-    from xdg_filter.colmap.sqlite_files import FileStamp
-
-    wal = database.with_name(database.name + "-wal")
-    return FileStamp.of(database), FileStamp.of(wal) if wal.exists() else None
-
-
-def check_source_unchanged(database: Path, stamp: tuple) -> None:
-    """Refuse to go on when ``database`` changed since ``stamp`` (:func:`source_stamp`): a
-    round that copies it again would score a state the first rounds never saw."""
-    from xdg_filter.errors import DatabaseChanged
-
-    if source_stamp(database) != stamp:
-        raise DatabaseChanged(
-            f"{database}: another process wrote to the database while the conflict scorer "
-            "mapped its private copies; nothing was edited. Run again when it is done"
-        )
 
 
 def set_aside(database: Path, pair_ids: list[int]) -> None:

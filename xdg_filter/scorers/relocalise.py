@@ -129,8 +129,9 @@ def pairs_fitting(
     if front.any():
         xy[front] = np.asarray(view.cameras[row].img_from_cam(cam[front]), dtype=np.float64)
     error = np.nan_to_num(np.linalg.norm(xy - keypoints[mine], axis=1), nan=np.inf)
-    position = {int(k): n for n, k in enumerate(incident.tolist())}
-    slot = np.array([position[int(k)] for k in owner.tolist()], dtype=np.int64)
+    position = np.full(len(edges), -1, dtype=np.int64)
+    position[incident] = np.arange(len(incident))
+    slot = position[owner]  # each correspondence's entry of ``incident``
     total = np.bincount(slot, minlength=len(incident))
     within = np.bincount(slot, weights=error <= max_error, minlength=len(incident))
     return (total >= MIN_FIT) & (within >= fit_share * np.maximum(total, 1))
