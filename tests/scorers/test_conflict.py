@@ -204,6 +204,49 @@ def test_of_the_splits_near_the_largest_conflict_the_weakest_cut_is_taken():
         ConflictScorer(conflict_window=-0.1)
 
 
+def test_the_bound_of_a_split_judged_by_pairs_that_agree_is_its_conflict():
+    scorer = ConflictScorer()  # bound_z = 2
+    unique = np.array([40.0, 60.0, 100.0])
+    landed = 0.8 * unique  # every pair: 80 % in the other side's own cells
+    assert scorer.lower_bound(0.8, landed, unique) == pytest.approx(0.8)
+
+
+def test_the_bound_is_the_conflict_less_bound_z_standard_errors_over_the_pairs():
+    unique = np.array([50.0, 50.0, 100.0, 20.0])
+    landed = np.array([45.0, 10.0, 70.0, 18.0])
+    conflict = landed.sum() / unique.sum()
+    n = len(unique)
+    se = np.sqrt(n / (n - 1) * np.sum((landed - conflict * unique) ** 2)) / unique.sum()
+    assert ConflictScorer().lower_bound(conflict, landed, unique) == pytest.approx(
+        conflict - 2 * se
+    )
+    assert ConflictScorer(bound_z=1.0).lower_bound(conflict, landed, unique) == pytest.approx(
+        conflict - se
+    )
+    assert ConflictScorer(bound_z=None).lower_bound(conflict, landed, unique) is None
+
+
+def test_few_pairs_that_disagree_bound_a_split_lower_than_many_that_agree():
+    scorer = ConflictScorer()
+    # The same pooled conflict (0.6): six pairs that disagree (0.2 / 1.0) against sixty
+    # pairs whose shares spread little (0.55 / 0.65).
+    few = np.full(6, 50.0), np.tile([10.0, 50.0], 3)
+    many = np.full(60, 50.0), np.tile([27.5, 32.5], 30)
+    low = scorer.lower_bound(0.6, few[1], few[0])
+    high = scorer.lower_bound(0.6, many[1], many[0])
+    assert low < scorer.min_conflict <= high < 0.6
+    # One pair gives no spread to bound it by: no verdict, whatever its share.
+    assert scorer.lower_bound(0.95, np.array([95.0]), np.array([100.0])) == 0.0
+    # A bound is a share: never below 0.
+    assert scorer.lower_bound(0.1, np.array([0.0, 20.0]), np.array([100.0, 100.0])) == 0.0
+
+
+def test_a_bound_of_zero_or_fewer_standard_errors_is_refused():
+    with pytest.raises(ValueError, match="bound_z must be > 0"):
+        ConflictScorer(bound_z=0.0)
+    assert ConflictScorer(bound_z=None).bound_z is None
+
+
 def test_the_spectral_order_puts_each_clique_on_one_side():
     edges, weights = _two_cliques(6, weak=1.0)
     order = spectral_order(12, edges, weights)
@@ -446,7 +489,8 @@ def test_no_split_of_a_correct_model_is_taken_when_it_would_keep_no_pair_across(
     edges = np.array([(x[1], x[2]) for x in inside])
     matches = [inliers.get(x[0]) for x in inside]
     rows = np.arange(view.num_images)
-    loose = ConflictScorer(min_conflict=0.25, keep_across=False)
+    # The rule alone: the conflict itself against min_conflict, not its bound.
+    loose = ConflictScorer(min_conflict=0.25, keep_across=False, bound_z=None)
     loose._cache = {}
     used, weight = loose.pair_usage(view, edges, matches)
     cut = loose.find_splits(view, edges, weight, rows, 0, used)
@@ -454,7 +498,7 @@ def test_no_split_of_a_correct_model_is_taken_when_it_would_keep_no_pair_across(
     for split in cut:
         _, values = loose.across_scores(view, edges, split, used)
         assert np.all(values < 0.8)  # each removes every pair across it
-    guarded = ConflictScorer(min_conflict=0.25)
+    guarded = ConflictScorer(min_conflict=0.25, bound_z=None)
     guarded._cache = {}
     assert guarded.find_splits(view, edges, weight, rows, 0, used) == []
     p, details = guarded.score_models([view], pairs, inliers)

@@ -40,15 +40,23 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    them that lands in a cell j *owns* — where j observes more points unique to B than points
    both groups observe — is the conflict of that direction (at least ``min_projected``
    visible unique points, else no verdict); the pair's conflict is the mean of its judged
-   directions, the split's the mean over its judged pairs. (Plain occupancy, "j observes some
-   unique-to-B point there", saturated on dense real images: the fountain control scored 0.92.)
-4. **Recursion**: a split is taken when the largest conflict reaches ``min_conflict``; each
+   directions, the split's the share pooled over its judged directions. (Plain occupancy, "j
+   observes some unique-to-B point there", saturated on dense real images: the fountain
+   control scored 0.92.) **Its bound**: the split's conflict less ``bound_z`` (2) standard
+   errors over its judged pairs (:meth:`ConflictScorer.lower_bound`). A fold's split is judged
+   by dozens of pairs that agree (measured on the first models of 44 duplicates, 26 turntable,
+   23 plain-table box and 23 street seeds: conflict 0.56-0.96 over 43-183 pairs, bound at most
+   0.02 lower); a split of a correct model that reaches a share near a fold's does so over a
+   few pairs that disagree (duplicates, correct models with only their true pairs: conflict
+   up to 0.61 over 4-32 pairs, bound at most 0.41). A split that one pair alone judges has
+   bound 0: no verdict.
+4. **Recursion**: a split is taken when the largest bound reaches ``min_conflict`` (0.5); each
    side is then searched again on its own, up to ``max_depth`` levels. Which split: the
    conflict says *that* two groups contradict each other, less well *where* their boundary
    runs: the images at a fold's seam see little that is unique (an end view filled by the
    duplicated face), so moving them across barely changes it (a duplicates scene: 0.795-0.816
    with the boundary anywhere among four such views). Of the candidate splits within
-   ``conflict_window`` (0.06) of the largest conflict (and reaching ``min_conflict``), the
+   ``conflict_window`` (0.06) of the largest conflict (and whose bound reaches it), the
    weakest cut is taken: the lowest conductance of the camera graph (the edge weight across
    over the lighter side's, :func:`~xdg_filter.scorers.splits.conductance`), the principle
    Heinly's candidates come from (the weakest links of the camera graph). A boundary one
@@ -141,12 +149,14 @@ class Split:
     num_pairs: int
     pair_conflicts: dict  # edge index -> conflict of that pair under this split
     source: str = "camera graph"  # or "capture order" (step 2's sequence candidates)
+    bound: float | None = None  # the conflict's lower bound over its pairs (``bound_z``)
 
 
 class ConflictScorer:
     """p(match) from conflicting observations between groups of a first reconstruction.
 
-    Settings (see the module docstring): ``min_conflict`` (0.6), ``cell`` (0.05),
+    Settings (see the module docstring): ``min_conflict`` (0.5; on the conflict's bound,
+    ``bound_z`` 2 standard errors below it; None: on the conflict itself), ``cell`` (0.05),
     ``min_projected`` (20), ``max_splits`` (64), ``pair_cuts`` (8), ``sequence_breaks`` (8;
     step 2's capture-order candidates, 0 turns them off), ``max_depth`` (4),
     ``conflict_window`` (0.06) and ``keep_across`` (True; step 4),
@@ -164,7 +174,7 @@ class ConflictScorer:
     def __init__(
         self,
         *,
-        min_conflict: float = 0.6,
+        min_conflict: float = 0.5,
         cell: float = 0.05,
         min_projected: int = 20,
         max_splits: int = 64,
@@ -182,6 +192,7 @@ class ConflictScorer:
         contradicted_inside: bool = True,
         keep_across: bool = True,
         sequence_breaks: int = 8,
+        bound_z: float | None = 2.0,
     ):
         if not 0.0 < min_conflict < 1.0:
             raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
@@ -201,6 +212,8 @@ class ConflictScorer:
             raise ValueError(f"transfer_error must be > 0 (or None), got {transfer_error}")
         if not 0.0 < contradicted_share <= 1.0:
             raise ValueError(f"contradicted_share must be in (0, 1], got {contradicted_share}")
+        if bound_z is not None and bound_z <= 0:
+            raise ValueError(f"bound_z must be > 0 (or None), got {bound_z}")
         if sequence_breaks < 0:
             raise ValueError(f"sequence_breaks must be >= 0, got {sequence_breaks}")
         if num_threads == 0 or num_threads < -1:
@@ -210,6 +223,7 @@ class ConflictScorer:
         self.contradicted_inside = contradicted_inside
         self.keep_across = keep_across
         self.sequence_breaks = sequence_breaks
+        self.bound_z = bound_z
         self.contradicted_share = contradicted_share
         self.pair_rule = pair_rule
         self.split_measure = split_measure
@@ -227,7 +241,9 @@ class ConflictScorer:
         self.num_threads = num_threads
         self.note = (
             f"conflicting observations in one first reconstruction (Heinly et al. 2014): "
-            f"splits with conflict >= {min_conflict:g} are cut; pairs it cannot judge kept"
+            f"splits whose conflict is >= {min_conflict:g}"
+            + ("" if bound_z is None else f" at {bound_z:g} standard errors below it")
+            + " are cut; pairs it cannot judge kept"
         )
         self.details: dict = {}
 
@@ -361,6 +377,7 @@ class ConflictScorer:
                         "images": [len(split.group), len(split.other)],
                         "source": split.source,
                         "conflict": round(split.conflict, 3),
+                        **({} if split.bound is None else {"bound": round(split.bound, 3)}),
                         "pairs_across": len(across),
                         "kept_across": int(np.sum(values >= KEEP_THRESHOLD)),
                     }
@@ -518,10 +535,10 @@ class ConflictScorer:
             if key in seen:
                 continue  # a capture-order stretch that the camera graph found too
             seen.add(key)
-            conflict, per_pair = self.split_conflict(view, edges, rows[side], rows[~side])
-            if not per_pair or conflict < self.min_conflict:
+            conflict, per_pair, bound = self.split_conflict(view, edges, rows[side], rows[~side])
+            if not per_pair or (conflict if bound is None else bound) < self.min_conflict:
                 continue
-            split = Split(rows[side], rows[~side], conflict, len(per_pair), per_pair, source)
+            split = Split(rows[side], rows[~side], conflict, len(per_pair), per_pair, source, bound)
             if self.keep_across:
                 # A fold leaves true pairs across its split that the folded model could not
                 # explain (they stay, and join the groups again in the next mapping); a cut
@@ -556,8 +573,9 @@ class ConflictScorer:
             return []
         return sequence_sides(order, breaks, closes_loop(order, local_edges, used))
 
-    def split_conflict(self, view: ModelView, edges, group, other) -> tuple[float, dict]:
-        """Mean conflict over the candidate pairs across (group, other), and each pair's.
+    def split_conflict(self, view: ModelView, edges, group, other) -> tuple:
+        """Conflict over the candidate pairs across (group, other), each pair's, and the lower
+        bound of the first (None when ``bound_z`` is None).
 
         A pair's conflict is the mean over its two directions that have at least
         ``min_projected`` visible unique points (:meth:`direction_entries`); in one direction,
@@ -580,7 +598,7 @@ class ConflictScorer:
         )
         across = np.flatnonzero(side[edges[:, 0]] * side[edges[:, 1]] == 2)
         if len(across) == 0:
-            return 0.0, {}
+            return 0.0, {}, None
         entries = [self.direction_entries(view, *edges[k]) for k in across.tolist()]
         entries += [self.direction_entries(view, *edges[k][::-1]) for k in across.tolist()]
         lengths = np.array([len(e[0]) for e in entries])
@@ -600,13 +618,33 @@ class ConflictScorer:
             if both[:, n].any()
         }
         if not values:
-            return 0.0, values
+            return 0.0, values, None
         if self.split_measure == "mean":
-            return float(np.mean(list(values.values()))), values
+            return float(np.mean(list(values.values()))), values, None
         # Pooled over the judged directions: a direction weighs by its visible unique points,
         # so the few-point pairs at the seam of a fold (where the two groups barely overlap
         # in the model) cannot pull down the verdict that the well-overlapping pairs give.
-        return float(landed[judged].sum() / num_unique[judged].sum()), values
+        pair_landed = np.where(judged, landed, 0.0).reshape(2, -1).sum(0)[both.any(0)]
+        pair_unique = np.where(judged, num_unique, 0.0).reshape(2, -1).sum(0)[both.any(0)]
+        conflict = float(pair_landed.sum() / pair_unique.sum())
+        return conflict, values, self.lower_bound(conflict, pair_landed, pair_unique)
+
+    def lower_bound(self, conflict: float, landed: np.ndarray, unique: np.ndarray):
+        """``conflict`` minus ``bound_z`` standard errors, the pairs as the sampled units (the
+        points of one pair are not independent: one pair's view decides them all together).
+
+        The ratio estimator's variance over ``n`` pairs, pair ``k`` with ``landed[k]`` of its
+        ``unique[k]`` visible unique points in the other side's own cells: ``n / (n - 1) *
+        sum((landed - conflict * unique) ** 2) / sum(unique) ** 2``. One pair gives no spread:
+        its bound is 0 (a split that one pair alone judges is no verdict).
+        """
+        if self.bound_z is None:
+            return None
+        n = len(landed)
+        if n < 2:
+            return 0.0
+        spread = n / (n - 1) * float(np.sum((landed - conflict * unique) ** 2))
+        return max(0.0, conflict - self.bound_z * np.sqrt(spread) / float(unique.sum()))
 
     def _grids(self, view: ModelView) -> tuple[np.ndarray, int, np.ndarray]:
         """Every observation's cell in its own image (global cell ids), the number of cells
