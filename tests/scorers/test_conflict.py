@@ -621,6 +621,33 @@ def test_a_misplaced_image_gets_back_the_set_aside_pairs_that_fit_its_better_pla
     assert without["restored_pair_ids"] == []
 
 
+@pytest.mark.slow
+def test_step_8_leaves_the_pairs_of_an_image_the_last_round_found_misplaced(
+    turntable, turntable_known
+):
+    """When the last round finds an image at its twin's place, no mapping follows: the model
+    step 8 would judge its pairs on still holds it there, so step 8 leaves them to step 7's
+    verdict (the pairs that fit its better place stay, the others go)."""
+    view, moved, pairs, inliers = _moved_to_its_twins_place(turntable, turntable_known)
+    by_id = [(pid, int(view.image_ids[a]), int(view.image_ids[b])) for pid, a, b in pairs]
+    true_share = {q.pair_id: q.true_inlier_ratio for q in turntable.pairs}
+    mine = [x[0] for x in by_id if int(view.image_ids[moved]) in (x[1], x[2])]
+    scorer = ConflictScorer(min_conflict=0.99, max_rounds=1)  # no split, no second mapping
+    p, details = scorer.score_rounds(
+        turntable.database_path, None, by_id, inliers, first=([view], 0.0)
+    )
+    (found,) = details["rounds"][-1]["misplaced_images"]
+    assert found["image_id"] == int(view.image_ids[moved])
+    # Its pairs keep step 7's verdict exactly (the round's own scores, before step 8).
+    step7, _ = scorer.score_models([view], by_id, inliers)
+    assert {q: p[q] for q in mine} == {q: step7[q] for q in mine}
+    fitting = [q for q in mine if true_share[q] >= 0.8 and p[q] >= 0.8]
+    assert len(fitting) >= 0.8 * found["pairs_fitting"] > 0
+    # Judged on the model that misplaces the image, step 8 would remove most of them.
+    shares = scorer.contradicted([view], [x for x in by_id if x[0] in fitting], inliers)
+    assert sum(v < scorer.contradicted_share for v in shares.values()) >= len(fitting) / 2
+
+
 def test_the_evidence_line_counts_the_images_explained_better_elsewhere_and_the_pairs_inside():
     from xdg_filter.scorers.conflict import looked_at
 

@@ -100,8 +100,10 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    its other pairs get ``p = 1 - u`` as across a split (the pairs that placed it go).
    ``relocalise_ratio=None`` turns it off.
 8. **What the last model contradicts** (:mod:`xdg_filter.scorers.consistency`): the last
-   mapping, once the rounds stop, is the scorer's best view of the scene. For each remaining
-   pair of two images in one model, each inlier whose keypoint in one image is a 3D point is
+   mapping, once the rounds stop, is the scorer's best view of the scene (but for an image
+   the last round found misplaced: no mapping followed, so its pairs keep step 7's verdict).
+   For each remaining pair of two images in one model, each inlier whose keypoint in one image
+   is a 3D point is
    carried into the other image; the pair's share of those landing within ``transfer_error``
    pixels (4) of the matched keypoint is its p when it is below ``contradicted_share`` (0.5):
    a doppelganger pair the model does not use, which a later mapping could still pick up,
@@ -329,8 +331,15 @@ class ConflictScorer:
                 pause_point("conflict-next-round")  # a test interrupts here: a copy edited
         if self.transfer_error is not None:
             # Step 8: the last mapping is the scorer's best view of the scene; a pair most of
-            # whose inliers it contradicts goes (p = the share it explains).
-            alive = [pair for pair in pairs if p[pair[0]] >= KEEP_THRESHOLD]
+            # whose inliers it contradicts goes (p = the share it explains). Not the pairs of
+            # an image the last round found misplaced: no mapping followed, this model still
+            # holds it at the wrong place, and step 7 has judged its pairs at the better one.
+            moved = {m["image_id"] for m in details["rounds"][-1]["misplaced_images"]}
+            alive = [
+                pair
+                for pair in pairs
+                if p[pair[0]] >= KEEP_THRESHOLD and pair[1] not in moved and pair[2] not in moved
+            ]
             shares = self.contradicted(views, alive, inliers)
             below = min(self.contradicted_share, KEEP_THRESHOLD)
             for pid, v in shares.items():
