@@ -317,9 +317,16 @@ def test_the_turntable_folded_unfiltered_maps_correctly_in_one_model_after_the_s
     assert unfiltered.folded
 
     inputs = _inputs(turntable.database_path, turntable.image_path)
-    scores = ConflictScorer().score(inputs).p_match
+    scorer = ConflictScorer()
+    scores = scorer.score(inputs).p_match
     removed = [pid for pid, p in scores.items() if p < 0.8]
     doppelgangers = set(turntable.doppelganger_pair_ids)
+    # The fold's split is judged by dozens of pairs that agree: its bound (step 3) sits just
+    # below its conflict (the first model of seed 0: 0.971 over 193 pairs across, bound 0.969).
+    (split,) = scorer.details["rounds"][0]["splits"]
+    assert split["pairs_across"] >= 20
+    assert scorer.min_conflict <= split["bound"] <= split["conflict"] < split["bound"] + 0.05
+    assert type(split["bound"]) is float  # the JSON report's number, not numpy's
     # The rounds remove the pairs the fold used; step 8 those the repaired model contradicts
     # (measured on seed 0: 114-115 of 115 removed in all; > 80 % before step 8).
     assert len(set(removed) & doppelgangers) >= 0.95 * len(doppelgangers)

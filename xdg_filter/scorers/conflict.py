@@ -653,7 +653,7 @@ class ConflictScorer:
         if n < 2:
             return 0.0
         spread = n / (n - 1) * float(np.sum((landed - conflict * unique) ** 2))
-        return max(0.0, conflict - self.bound_z * np.sqrt(spread) / float(unique.sum()))
+        return max(0.0, conflict - self.bound_z * float(np.sqrt(spread)) / float(unique.sum()))
 
     def _grids(self, view: ModelView) -> tuple[np.ndarray, int, np.ndarray]:
         """Every observation's cell in its own image (global cell ids), the number of cells
