@@ -2,7 +2,7 @@
 
     python benchmarks/bench_conflict.py                          # 10,000 images, 1,000,000 pairs
     python benchmarks/bench_conflict.py --images 1000 --pairs 100000          # a tenth
-    python benchmarks/bench_conflict.py --baseline     # and without pair cuts, capture order
+    python benchmarks/bench_conflict.py --baseline     # and without pair cuts, capture order, bound
 
 pycolmap cannot map 10,000 images on a 2-core machine in a benchmark's time (its synthetic
 dataset generator alone took 103 s for 1,000 images), so the scorer's own part is measured on a
@@ -103,6 +103,8 @@ SEARCHES = {
     "default": {},
     "without pair cuts": {"pair_cuts": 0},
     "without capture order": {"sequence_breaks": 0},
+    # Session 16's test of a candidate, its conflict against 0.6, without step 3's bound.
+    "without the bound": {"bound_z": None, "min_conflict": 0.6},
 }
 
 
@@ -142,7 +144,7 @@ def main() -> int:
     parser.add_argument(
         "--baseline",
         action="store_true",
-        help="also run each size without the pair cuts and without the capture order",
+        help="also run each size without the pair cuts, the capture order or the bound",
     )
     parser.add_argument("--child", choices=list(SEARCHES), help=argparse.SUPPRESS)
     args = parser.parse_args()

@@ -44,12 +44,12 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    observes some unique-to-B point there", saturated on dense real images: the fountain
    control scored 0.92.) **Its bound**: the split's conflict less ``bound_z`` (2) standard
    errors over its judged pairs (:meth:`ConflictScorer.lower_bound`). A fold's split is judged
-   by dozens of pairs that agree (measured on the first models of 44 duplicates, 26 turntable,
-   23 plain-table box and 23 street seeds: conflict 0.56-0.96 over 43-183 pairs, bound at most
-   0.02 lower); a split of a correct model that reaches a share near a fold's does so over a
-   few pairs that disagree (duplicates, correct models with only their true pairs: conflict
-   up to 0.61 over 4-32 pairs, bound at most 0.41). A split that one pair alone judges has
-   bound 0: no verdict.
+   by dozens of pairs that agree (the folded first models of 139 rendered scenes, duplicates,
+   turntable, both boxes and street: the largest conflict 0.56-0.98 over 28-203 pairs, its
+   bound at most 0.043 lower); a split of a correct model that reaches a share near a fold's
+   does so over a few pairs that disagree (the duplicates' correct models with only their true
+   pairs: conflict up to 0.61 over 3-28 pairs, bound at most 0.41). A split that one pair
+   alone judges has bound 0: no verdict. (``split_measure="mean"`` has no bound.)
 4. **Recursion**: a split is taken when the largest bound reaches ``min_conflict`` (0.5); each
    side is then searched again on its own, up to ``max_depth`` levels. Which split: the
    conflict says *that* two groups contradict each other, less well *where* their boundary
