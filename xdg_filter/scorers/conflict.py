@@ -620,11 +620,12 @@ class ConflictScorer:
         judged = num_unique >= self.min_projected
         share = np.where(judged, landed / np.maximum(num_unique, 1), 0.0)
         both = judged.reshape(2, -1)
+        judged_pair = both.any(0)  # a pair with at least one judged direction
         total = share.reshape(2, -1).sum(0)
         values = {
             int(k): float(total[n] / both[:, n].sum())
             for n, k in enumerate(across.tolist())
-            if both[:, n].any()
+            if judged_pair[n]
         }
         if not values:
             return 0.0, values, None
@@ -633,8 +634,8 @@ class ConflictScorer:
         # Pooled over the judged directions: a direction weighs by its visible unique points,
         # so the few-point pairs at the seam of a fold (where the two groups barely overlap
         # in the model) cannot pull down the verdict that the well-overlapping pairs give.
-        pair_landed = np.where(judged, landed, 0.0).reshape(2, -1).sum(0)[both.any(0)]
-        pair_unique = np.where(judged, num_unique, 0.0).reshape(2, -1).sum(0)[both.any(0)]
+        pair_landed = np.where(judged, landed, 0.0).reshape(2, -1).sum(0)[judged_pair]
+        pair_unique = np.where(judged, num_unique, 0.0).reshape(2, -1).sum(0)[judged_pair]
         conflict = float(pair_landed.sum() / pair_unique.sum())
         return conflict, values, self.lower_bound(conflict, pair_landed, pair_unique)
 
