@@ -26,7 +26,8 @@ if never photographed; the cache is untouched): what a scene is without its hard
 
 ``--sensitivity`` maps the conflict scorer's first reconstruction once per scene and then
 scores it with every setting at its default and at -50 % / +50 % (one setting changed at a
-time; ``keep_across``, a rule, off), printing the verdict of each cell.
+time; ``keep_across``, a rule, off; ``max_view_angle``, a rule off by default, on at 40
+degrees), printing the verdict of each cell.
 """
 
 from __future__ import annotations
@@ -76,8 +77,9 @@ SENSITIVITY = {
     "relocalise_ratio": (1.5, 1.25, 1.75),
     "transfer_error": (4.0, 2.0, 6.0),
     "contradicted_share": (0.5, 0.25, 0.75),
-    # A rule, not a number: on and off.
+    # Rules, not numbers: on and off (max_view_angle: off by default, on at 40 degrees).
     "keep_across": (True, False),
+    "max_view_angle": (None, 40.0),
 }
 
 

@@ -7,7 +7,9 @@ import shutil
 import sqlite3
 
 import numpy as np
+import pycolmap
 import pytest
+from helpers.array_views import array_view
 
 from xdg_filter.colmap.database import ColmapDatabase
 from xdg_filter.scorers import ScorerOptions, make_scorer
@@ -16,6 +18,7 @@ from xdg_filter.scorers.conflict import (
     ConflictScorer,
     maximum_spanning_tree,
     pairs_inside,
+    rays_between,
     spectral_order,
     tree_side,
 )
@@ -245,6 +248,45 @@ def test_a_bound_of_zero_or_fewer_standard_errors_is_refused():
     with pytest.raises(ValueError, match="bound_z must be > 0"):
         ConflictScorer(bound_z=0.0)
     assert ConflictScorer(bound_z=None).bound_z is None
+
+
+def test_the_angle_between_two_rays_is_taken_at_each_point():
+    centers = np.array([[0.0, -6.0, 0.0], [6.0, 0.0, 0.0], [0.0, -12.0, 0.0]])
+    points = np.array([[0.0, 0.0, 0.0], [0.0, -3.0, 0.0]])
+    cosine = rays_between(centers, 0, 1, points)
+    assert cosine[0] == pytest.approx(0.0, abs=1e-12)  # 90 degrees round the origin
+    assert cosine[1] == pytest.approx(-3.0 / np.hypot(6.0, 3.0))  # (0, -3): rays (0, -3), (6, 3)
+    # Cameras 0 and 2 on one line through the points: the same side of both, and a point
+    # between the two cameras seen from opposite sides.
+    assert rays_between(centers, 0, 2, points) == pytest.approx([1.0, 1.0])
+    assert rays_between(centers, 0, 2, np.array([[0.0, -9.0, 0.0]])) == pytest.approx([-1.0])
+
+
+def test_a_point_counts_as_visible_only_to_an_image_that_looks_at_it_from_near_the_same_side():
+    """Step 3's ``max_view_angle`` (off by default): image 1 looks at the points 20 degrees
+    round from image 0, image 2 90 degrees round; all three observe every point, so without the
+    angle all of 0's points are visible to both, with it (40 degrees) only to image 1."""
+    camera = pycolmap.Camera.create_from_model_id(
+        1, pycolmap.CameraModelId.PINHOLE, 500.0, 640, 480
+    )
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-0.3, 0.3, (150, 3))
+    round_ = [np.radians(a) for a in (0.0, 20.0, 90.0)]
+    centers = [(8 * np.sin(a), -8 * np.cos(a), 0.5) for a in round_]
+    view = array_view(camera, centers, points)
+    counts = {}
+    for angle in (40.0, None):
+        scorer = ConflictScorer(max_view_angle=angle)
+        scorer._cache = {}
+        counts[angle] = [len(scorer.direction_entries(view, 0, j)[0]) for j in (1, 2)]
+    assert counts[None][0] == counts[None][1] > 100
+    assert counts[40.0] == [counts[None][0], 0]
+
+
+@pytest.mark.parametrize("angle", [0.0, -10.0, 181.0])
+def test_a_view_angle_out_of_range_is_refused(angle):
+    with pytest.raises(ValueError, match="max_view_angle"):
+        ConflictScorer(max_view_angle=angle)
 
 
 def test_the_spectral_order_puts_each_clique_on_one_side():
@@ -510,6 +552,46 @@ def test_no_split_of_a_correct_model_is_taken_when_it_would_keep_no_pair_across(
     assert guarded.find_splits(view, edges, weight, rows, 0, used) == []
     p, details = guarded.score_models([view], pairs, inliers)
     assert details["splits"] == []
+
+
+@pytest.mark.slow
+def test_the_view_angle_keeps_every_split_of_a_correct_model_far_below_min_conflict(
+    turntable, turntable_known
+):
+    """Step 3's ``max_view_angle`` on the correct model with its true pairs only: the camera
+    graph's candidate splits conflict through pairs that look at the object from far round
+    (the surface gives other features there), so counted at every angle their bounds come
+    nearer ``min_conflict``; within 40 degrees every one stays under half of it (measured,
+    seed 0: the largest bound 0.12 within 40 degrees, 0.27 at every angle). Off by default: it
+    also hides the folds of some duplicated scenes that only wide-angle pairs show (README)."""
+    doppelgangers = set(turntable.doppelganger_pair_ids)
+    pairs = [
+        (c.pair_id, c.image_id1, c.image_id2)
+        for c in _inputs(turntable.database_path).candidates
+        if c.pair_id not in doppelgangers
+    ]
+    inliers = _all_inliers(turntable.database_path)
+    view = ModelView.from_reconstruction(turntable_known)
+    inside = pairs_inside(view, pairs)
+    edges = np.array([(x[1], x[2]) for x in inside])
+    matches = [inliers.get(x[0]) for x in inside]
+    rows = np.arange(view.num_images)
+    largest = {}
+    for angle in (40.0, None):
+        scorer = ConflictScorer(max_view_angle=angle)
+        scorer._cache = {}
+        _, weight = scorer.pair_usage(view, edges, matches)
+        strong = weight > 0
+        sides = candidate_sides(view.num_images, edges[strong], weight[strong], 64, 8)
+        bounds = [
+            scorer.split_conflict(view, edges, rows[side], rows[~side])[2] or 0.0
+            for side in sides
+            if 2 <= side.sum() <= len(side) - 2
+        ]
+        assert len(bounds) > 20
+        largest[angle] = max(bounds)
+    assert largest[40.0] < 0.5 * ConflictScorer().min_conflict
+    assert largest[None] > largest[40.0] + 0.08
 
 
 @pytest.mark.slow

@@ -6,45 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pycolmap
 import pytest
+from helpers.array_views import array_view
 
 from xdg_filter.scorers.consistency import MIN_TRANSFERABLE, transferred_shares
-from xdg_filter.scorers.model_view import ModelView
-
-
-def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    forward = (target - center) / np.linalg.norm(target - center)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    return np.stack([right, down, forward])  # rows: camera x, y, z in world coordinates
-
-
-def _view(camera, centers, points, forward=None) -> ModelView:
-    """Cameras at ``centers`` looking at the origin (or along ``forward``); keypoint k of every
-    image is point k, and every image observes every point (a model where every inlier can be
-    carried)."""
-    poses, keypoints = [], []
-    for center in centers:
-        center = np.asarray(center, float)
-        R = _look_at(center, np.zeros(3) if forward is None else center + forward)
-        pose = np.hstack([R, (-R @ center)[:, None]])
-        poses.append(pose)
-        cam = points @ R.T + pose[:, 3]
-        keypoints.append(np.asarray(camera.img_from_cam(cam), dtype=np.float64))
-    n, num = len(centers), len(points)
-    return ModelView(
-        image_ids=np.arange(1, n + 1, dtype=np.int64),
-        cam_from_world=np.stack(poses),
-        cameras=[camera] * n,
-        sizes=np.tile([float(camera.width), float(camera.height)], (n, 1)),
-        obs_image=np.repeat(np.arange(n), num),
-        obs_point=np.tile(np.arange(num), n),
-        obs_xy=np.concatenate(keypoints),
-        xyz=points,
-        keypoint_point={k: np.arange(num, dtype=np.int64) for k in range(n)},
-        starts=np.arange(n + 1, dtype=np.int64) * num,
-        keypoint_source=lambda row: keypoints[row],
-    )
 
 
 @pytest.fixture(params=["PINHOLE", "SIMPLE_RADIAL"])
@@ -63,7 +27,7 @@ def camera(request):
 def test_true_matches_are_carried_onto_their_keypoints_and_a_twin_s_are_not(camera):
     rng = np.random.default_rng(0)
     points = rng.uniform(-1, 1, (200, 3))
-    view = _view(camera, [(0.0, -6.0, 1.0), (3.0, -5.0, 1.5), (-3.0, -5.0, 0.5)], points)
+    view = array_view(camera, [(0.0, -6.0, 1.0), (3.0, -5.0, 1.5), (-3.0, -5.0, 0.5)], points)
     true = np.stack([np.arange(200), np.arange(200)], 1).astype(np.uint32)
     # A doppelganger pair: image 0's keypoints of the points matched to image 1's keypoints of
     # other points (a copy of the scene moved aside would give such matches).
@@ -84,7 +48,7 @@ def test_a_twin_along_the_baseline_fits_the_epipolar_geometry_but_is_not_carried
     facade = np.stack([rng.uniform(-2, 2, 150), np.full(150, 4.0), rng.uniform(-1, 1, 150)], 1)
     copy = facade + np.array([6.0, 0.0, 0.0])  # the twin building, 6 units along the street
     # Image 1, 6 units on, sees the copy exactly where image 0 sees the facade.
-    view = _view(
+    view = array_view(
         camera,
         [(0.0, 0.0, 0.0), (6.0, 0.0, 0.0)],
         np.concatenate([facade, copy]),
@@ -112,7 +76,7 @@ def test_a_twin_along_the_baseline_fits_the_epipolar_geometry_but_is_not_carried
 def test_a_pose_moved_contradicts_its_true_pairs_and_too_few_points_give_no_verdict(camera):
     rng = np.random.default_rng(1)
     points = rng.uniform(-1, 1, (150, 3))
-    view = _view(camera, [(0.0, -6.0, 1.0), (3.0, -5.0, 1.5)], points)
+    view = array_view(camera, [(0.0, -6.0, 1.0), (3.0, -5.0, 1.5)], points)
     true = np.stack([np.arange(150), np.arange(150)], 1).astype(np.uint32)
     # Image 1 registered elsewhere: it observes none of these points, and image 0's points
     # land away from its keypoints.

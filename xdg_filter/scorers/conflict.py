@@ -50,6 +50,14 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    does so over a few pairs that disagree (the duplicates' correct models with only their true
    pairs: conflict up to 0.61 over 3-28 pairs, bound at most 0.41). A split that one pair
    alone judges has bound 0: no verdict. (``split_measure="mean"`` has no bound.)
+   ``max_view_angle`` (session 18, off by default): count a point as visible in j only where
+   j looks at it from at most that many degrees off i's direction (the angle at the point
+   between its rays to the two centres; from farther round a surface gives other features).
+   Measured at 40 degrees: the splits of correct models fall far lower (the turntable's
+   correct model: the largest bound 0.12 against 0.27), folds' hardly move, and
+   ``min_conflict`` holds from 0.35 to 0.6 on every sensitivity row (off: 0.45 to 0.6) -- but
+   4 of the 31 duplicated scenes repaired stay folded (12, 13, 20, 46; 36 is repaired): their
+   later folds show only through pairs that the folded model places 60-140 degrees apart.
 4. **Recursion**: a split is taken when the largest bound reaches ``min_conflict`` (0.5); each
    side is then searched again on its own, up to ``max_depth`` levels. Which split: the
    conflict says *that* two groups contradict each other, less well *where* their boundary
@@ -165,7 +173,8 @@ class ConflictScorer:
     ``occlusion_margin`` (1.1), ``max_rounds`` (3), ``relocalise_ratio`` (1.5; step 7),
     ``transfer_error`` (4.0) and ``contradicted_share`` (0.5; step 8, and inside the sides of
     a taken split in every round: ``contradicted_inside``, True); ``pair_rule`` ("used";
-    "conflict" is the measured alternative).
+    "conflict" is the measured alternative); ``max_view_angle`` (None; step 3's measured
+    alternative).
     ``num_threads`` is pycolmap's for the mappings: 1 (the default) gives the same scores on
     every run; pycolmap's multi-threaded mapper does not (-1: all cores).
     """
@@ -195,6 +204,7 @@ class ConflictScorer:
         keep_across: bool = True,
         sequence_breaks: int = 8,
         bound_z: float | None = 2.0,
+        max_view_angle: float | None = None,
     ):
         if not 0.0 < min_conflict < 1.0:
             raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
@@ -216,6 +226,8 @@ class ConflictScorer:
             raise ValueError(f"contradicted_share must be in (0, 1], got {contradicted_share}")
         if bound_z is not None and bound_z <= 0:
             raise ValueError(f"bound_z must be > 0 (or None), got {bound_z}")
+        if max_view_angle is not None and not 0.0 < max_view_angle <= 180.0:
+            raise ValueError(f"max_view_angle must be in (0, 180] (or None), got {max_view_angle}")
         if sequence_breaks < 0:
             raise ValueError(f"sequence_breaks must be >= 0, got {sequence_breaks}")
         if num_threads == 0 or num_threads < -1:
@@ -240,6 +252,10 @@ class ConflictScorer:
         # A projected point deeper than this times the mean depth of what the image observes
         # in that cell is hidden behind it (the far side of an object), not missing from it.
         self.occlusion_margin = occlusion_margin
+        # When set, a point i observes counts in j only where j looks at it from at most this
+        # many degrees off i's direction (session 18's measured alternative, off by default:
+        # see the module docstring, step 3).
+        self.max_view_angle = max_view_angle
         self.num_threads = num_threads
         self.note = (
             f"conflicting observations in one first reconstruction (Heinly et al. 2014): "
@@ -671,6 +687,14 @@ class ConflictScorer:
             self._cache["grids"] = (own + offsets[rows], int(offsets[-1]), offsets)
         return self._cache["grids"]
 
+    def rays_agree(self, view: ModelView, i: int, j: int, points: np.ndarray) -> np.ndarray:
+        """Which of ``points`` j looks at from at most ``max_view_angle`` degrees off i's view
+        of them (the angle at the point between its rays to the two camera centres)."""
+        if "centers" not in self._cache:
+            self._cache["centers"] = view.camera_centers()
+        cosine = rays_between(self._cache["centers"], i, j, points)
+        return cosine >= np.cos(np.radians(self.max_view_angle))
+
     def direction_entries(self, view: ModelView, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
         """i's observations whose points j could see (global observation ids), and the global
         cells of j they fall in.
@@ -691,16 +715,26 @@ class ConflictScorer:
         mean_depth = np.bincount(
             their_cells, weights=np.nan_to_num(their_depth), minlength=num_cells
         ) / np.maximum(count, 1)
-        xy, depth = view.project(j, view.xyz[view.obs_point[view.observations(i)]])
+        points = view.xyz[view.obs_point[view.observations(i)]]
+        xy, depth = view.project(j, points)
         inside = np.flatnonzero(np.isfinite(xy[:, 0]))
         size = self.cell * float(view.sizes[j].max())
         cells = cell_index(xy[inside], size, int(view.sizes[j, 0] // size) + 1)
         seen = (count[cells] > 0) & (depth[inside] <= self.occlusion_margin * mean_depth[cells])
+        if self.max_view_angle is not None:
+            seen &= self.rays_agree(view, i, j, points[inside])
         self._cache[key] = (
             (inside[seen] + view.starts[i]).astype(np.int32),  # int32: 1.3 M pairs x 2 at 10k
             (cells[seen] + offsets[j]).astype(np.int32),
         )
         return self._cache[key]
+
+
+def rays_between(centers: np.ndarray, i: int, j: int, points: np.ndarray) -> np.ndarray:
+    """Cosine of the angle at each of ``points`` between its rays to camera centres i and j."""
+    to_i, to_j = centers[i] - points, centers[j] - points
+    norms = np.linalg.norm(to_i, axis=1) * np.linalg.norm(to_j, axis=1)
+    return np.einsum("nk,nk->n", to_i, to_j) / np.maximum(norms, 1e-12)
 
 
 def weakest_near_best(conflicts: list[float], cuts: list[float], window: float) -> int:

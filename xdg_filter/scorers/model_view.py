@@ -78,6 +78,11 @@ class ModelView:
     def num_images(self) -> int:
         return int(self.image_ids.size)
 
+    def camera_centers(self) -> np.ndarray:
+        """(N, 3) every image's projection centre in world coordinates."""
+        rotation, translation = self.cam_from_world[:, :, :3], self.cam_from_world[:, :, 3]
+        return -np.einsum("nji,nj->ni", rotation, translation)
+
     def observations(self, row: int) -> slice:
         return slice(int(self.starts[row]), int(self.starts[row + 1]))
 
