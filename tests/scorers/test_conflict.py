@@ -5,13 +5,15 @@ from __future__ import annotations
 import hashlib
 import shutil
 import sqlite3
+import tempfile
 
 import numpy as np
 import pycolmap
 import pytest
 from helpers.array_views import array_view
+from helpers.synthetic import row_hashes
 
-from xdg_filter.colmap.database import ColmapDatabase
+from xdg_filter.colmap.database import ColmapDatabase, pair_id_to_image_pair
 from xdg_filter.scorers import ScorerOptions, make_scorer
 from xdg_filter.scorers.base import ScoringInputs
 from xdg_filter.scorers.conflict import (
@@ -799,6 +801,119 @@ def test_a_write_to_the_users_database_between_two_copies_is_refused(synthetic, 
     finally:
         conn.close()
     assert DatabaseChanged.code == ExitCode.DATABASE_CHANGED
+
+
+class _Rounds(ConflictScorer):
+    """The conflict scorer whose first round removes ``removed`` and whose second round finds
+    ``restored`` of them to be true pairs after all, as step 7 does for an image at its twin's
+    place (the real steps run too, and find nothing on the synthetic scene). Each round records
+    the pairs it was given alive and set aside, and the inliers that the ``removed`` pairs
+    still have in the private copy it mapped (``scratch``: where the scorer's temporary folders
+    go). ``meddle``: called in the second round, as another process."""
+
+    def __init__(self, removed, restored, scratch, meddle=None):
+        super().__init__(max_rounds=3)
+        self.removed, self.restored, self.meddle, self.seen = removed, restored, meddle, []
+        self.scratch = scratch
+
+    def score_models(self, models, pairs, inliers, set_aside_pairs=()):
+        p, found = super().score_models(models, pairs, inliers, set_aside_pairs)
+        (copy,) = self.scratch.glob("xdg-conflict-*/database.db")
+        with ColmapDatabase.open(copy, writable=False) as db:
+            in_copy = {
+                r.pair_id: len(r.inlier_matches)
+                for r in db.iter_two_view_geometries()
+                if r.pair_id in self.removed
+            }
+        self.seen.append(([x[0] for x in pairs], [x[0] for x in set_aside_pairs], in_copy))
+        if len(self.seen) == 1:
+            p.update({pid: 0.1 for pid in self.removed})
+        elif len(self.seen) == 2:
+            found["restored_pair_ids"] = list(self.restored)
+            if self.meddle is not None:
+                self.meddle()
+        return p, found
+
+
+def _three_true_pairs(synthetic) -> list[int]:
+    """Three pairs inside copy A with the most inliers."""
+    with ColmapDatabase.open(synthetic.database, writable=False) as db:
+        names = db.image_names()
+        rows = [
+            (len(r.inlier_matches), r.pair_id)
+            for r in db.iter_two_view_geometries()
+            if all(names[i].startswith("A_") for i in pair_id_to_image_pair(r.pair_id))
+        ]
+    return [pid for _, pid in sorted(rows, reverse=True)[:3]]
+
+
+@pytest.fixture
+def scratch(tmp_path, monkeypatch):
+    """The scorer's temporary folders, in a folder of this test's own."""
+    folder = tmp_path / "scratch"
+    folder.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(folder))
+    return folder
+
+
+def test_a_restored_pair_is_mapped_again_from_a_fresh_copy_and_the_others_stay_aside(
+    synthetic, scratch
+):
+    """Step 6's restore path through whole rounds (real mappings of private copies): round 1
+    sets three true pairs aside, round 2 brings one back, so round 3 maps a fresh copy of the
+    user's database with only the other two set aside; the restored pair ends kept, the others
+    removed. The user's file is only read, and no temporary folder is left."""
+    digest = hashlib.sha256(synthetic.database.read_bytes()).hexdigest()
+    removed = _three_true_pairs(synthetic)
+    inputs = _inputs(synthetic.database)
+    pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
+    inliers = _all_inliers(synthetic.database)
+    scorer = _Rounds(removed, removed[:1], scratch)
+    p, details = scorer.score_rounds(synthetic.database, None, pairs, inliers)
+    assert [r["restored"] for r in details["rounds"]] == [0, 1, 0]
+    (_, aside1, copy1), (_, aside2, copy2), (alive3, aside3, copy3) = scorer.seen
+    full = {pid: len(inliers[pid]) for pid in removed}
+    assert aside1 == [] and copy1 == full  # round 1 mapped the copy as the user's file is
+    assert sorted(aside2) == sorted(removed)
+    assert all(copy2.get(pid, 0) == 0 for pid in removed)  # set aside in the copy round 2 mapped
+    assert sorted(aside3) == sorted(removed[1:]) and removed[0] in alive3
+    assert copy3[removed[0]] == full[removed[0]]  # a fresh copy: alive again
+    assert all(copy3.get(pid, 0) == 0 for pid in removed[1:])  # and the others set aside there
+    assert p[removed[0]] == 1.0 and all(p[pid] < 0.8 for pid in removed[1:])
+    assert hashlib.sha256(synthetic.database.read_bytes()).hexdigest() == digest
+    assert list(scratch.iterdir()) == []
+
+
+def test_a_write_to_the_users_database_before_the_fresh_copy_stops_the_rounds(synthetic, scratch):
+    """The fresh copy of a round that restores pairs must be the state first copied: another
+    process's write since (here in the second round) stops the scorer with DatabaseChanged
+    (exit 14) before a third mapping; the other tool's table is all that changed."""
+    from xdg_filter.errors import DatabaseChanged
+
+    def another_tool():
+        conn = sqlite3.connect(synthetic.database)
+        try:
+            conn.execute("CREATE TABLE another_tool (x INTEGER)")
+            conn.commit()
+        finally:
+            conn.close()
+
+    before = row_hashes(synthetic.database)
+    removed = _three_true_pairs(synthetic)
+    inputs = _inputs(synthetic.database)
+    pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
+    scorer = _Rounds(removed, removed[:1], scratch, meddle=another_tool)
+    with pytest.raises(DatabaseChanged, match="another process wrote to the database"):
+        scorer.score_rounds(synthetic.database, None, pairs, _all_inliers(synthetic.database))
+    assert len(scorer.seen) == 2  # no third mapping
+    assert row_hashes(synthetic.database) == before
+    conn = sqlite3.connect(synthetic.database)
+    try:
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    finally:
+        conn.close()
+    assert "another_tool" in tables
+    assert list(scratch.iterdir()) == []
 
 
 def test_a_relocalise_ratio_of_one_or_less_is_refused():
