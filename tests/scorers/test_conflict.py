@@ -520,6 +520,22 @@ def turntable_known(turntable, tmp_path_factory):
     return models[0]
 
 
+def _true_pairs_on(scene, model):
+    """The scene's true pairs (pair_id, image_id1, image_id2), every pair's inliers, the model as
+    a view, and the edges (image rows) and inliers of the true pairs inside it."""
+    doppelgangers = set(scene.doppelganger_pair_ids)
+    pairs = [
+        (c.pair_id, c.image_id1, c.image_id2)
+        for c in _inputs(scene.database_path).candidates
+        if c.pair_id not in doppelgangers
+    ]
+    inliers = _all_inliers(scene.database_path)
+    view = ModelView.from_reconstruction(model)
+    inside = pairs_inside(view, pairs)
+    edges = np.array([(x[1], x[2]) for x in inside])
+    return pairs, inliers, view, edges, [inliers.get(x[0]) for x in inside]
+
+
 @pytest.mark.slow
 def test_no_split_of_a_correct_model_is_taken_when_it_would_keep_no_pair_across(
     turntable, turntable_known
@@ -528,17 +544,7 @@ def test_no_split_of_a_correct_model_is_taken_when_it_would_keep_no_pair_across(
     pairs are gone) uses every pair, so a split of it would remove every pair across it and
     make two models of one: with ``min_conflict`` lowered until splits of it qualify, none is
     taken; without the rule they are, each removing every pair across."""
-    doppelgangers = set(turntable.doppelganger_pair_ids)
-    pairs = [
-        (c.pair_id, c.image_id1, c.image_id2)
-        for c in _inputs(turntable.database_path).candidates
-        if c.pair_id not in doppelgangers
-    ]
-    inliers = _all_inliers(turntable.database_path)
-    view = ModelView.from_reconstruction(turntable_known)
-    inside = pairs_inside(view, pairs)
-    edges = np.array([(x[1], x[2]) for x in inside])
-    matches = [inliers.get(x[0]) for x in inside]
+    pairs, inliers, view, edges, matches = _true_pairs_on(turntable, turntable_known)
     rows = np.arange(view.num_images)
     # The rule alone: the conflict itself against min_conflict, not its bound.
     loose = ConflictScorer(min_conflict=0.25, keep_across=False, bound_z=None)
@@ -566,17 +572,7 @@ def test_the_view_angle_keeps_every_split_of_a_correct_model_far_below_min_confl
     nearer ``min_conflict``; within 40 degrees every one stays under half of it (measured,
     seed 0: the largest bound 0.12 within 40 degrees, 0.27 at every angle). Off by default: it
     also hides the folds of some duplicated scenes that only wide-angle pairs show (README)."""
-    doppelgangers = set(turntable.doppelganger_pair_ids)
-    pairs = [
-        (c.pair_id, c.image_id1, c.image_id2)
-        for c in _inputs(turntable.database_path).candidates
-        if c.pair_id not in doppelgangers
-    ]
-    inliers = _all_inliers(turntable.database_path)
-    view = ModelView.from_reconstruction(turntable_known)
-    inside = pairs_inside(view, pairs)
-    edges = np.array([(x[1], x[2]) for x in inside])
-    matches = [inliers.get(x[0]) for x in inside]
+    _, _, view, edges, matches = _true_pairs_on(turntable, turntable_known)
     rows = np.arange(view.num_images)
     largest = {}
     for angle in (40.0, None):
