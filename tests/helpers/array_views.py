@@ -5,15 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from xdg_filter.demo.scene import _look_at as look_at
 from xdg_filter.scorers.model_view import ModelView
-
-
-def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    forward = (target - center) / np.linalg.norm(target - center)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    return np.stack([right, down, forward])  # rows: camera x, y, z in world coordinates
 
 
 def array_view(camera, centers, points, forward=None) -> ModelView:
