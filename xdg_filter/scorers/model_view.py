@@ -86,20 +86,30 @@ class ModelView:
     def observations(self, row: int) -> slice:
         return slice(int(self.starts[row]), int(self.starts[row + 1]))
 
-    def project(self, row: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel positions and depths of ``points`` in image ``row``; NaN behind or outside."""
+    def project(
+        self,
+        row: int,
+        points: np.ndarray,
+        cam_from_world: np.ndarray | None = None,
+        inside_only: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel positions and depths of ``points`` in image ``row``; NaN behind the camera or
+        (``inside_only``) outside the image. ``cam_from_world`` (3 x 4): the pose to project
+        from instead of the registered one (step 7's better pose)."""
         if len(points) == 0:
             return np.zeros((0, 2)), np.zeros(0)
-        pose = self.cam_from_world[row]
+        pose = self.cam_from_world[row] if cam_from_world is None else cam_from_world
         cam = points @ pose[:, :3].T + pose[:, 3]
         out = np.full((len(points), 2), np.nan)
         front = cam[:, 2] > 1e-6
         if front.any():
             xy = np.asarray(self.cameras[row].img_from_cam(cam[front]), dtype=np.float64)
-            w, h = self.sizes[row]
-            inside = (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
-            keep = np.flatnonzero(front)[inside]
-            out[keep] = xy[inside]
+            keep = np.flatnonzero(front)
+            if inside_only:
+                w, h = self.sizes[row]
+                inside = (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
+                keep, xy = keep[inside], xy[inside]
+            out[keep] = xy
         depth = np.where(np.isfinite(out[:, 0]), cam[:, 2], np.nan)
         return out, depth
 

@@ -123,11 +123,9 @@ def pairs_fitting(
     if len(points) == 0:
         return fits
     keypoints = np.asarray(view.keypoint_source(row), dtype=np.float64).reshape(-1, 2)
-    cam = view.xyz[points] @ cam_from_world[:, :3].T + cam_from_world[:, 3]
-    xy = np.full((len(points), 2), np.nan)
-    front = cam[:, 2] > 1e-6
-    if front.any():
-        xy[front] = np.asarray(view.cameras[row].img_from_cam(cam[front]), dtype=np.float64)
+    # Anywhere in front of the camera: a point just outside the image can still lie within
+    # max_error of a keypoint at its border.
+    xy, _ = view.project(row, view.xyz[points], cam_from_world, inside_only=False)
     error = np.nan_to_num(np.linalg.norm(xy - keypoints[mine], axis=1), nan=np.inf)
     position = np.full(len(edges), -1, dtype=np.int64)
     position[incident] = np.arange(len(incident))
