@@ -190,6 +190,33 @@ def test_a_database_the_mapper_would_choke_on_is_refused_before_any_edit(base, s
         space.close()
 
 
+@pytest.mark.parametrize("case", ["camera smaller than its images", "names past int()"])
+def test_rows_pycolmap_maps_but_that_are_odd_are_scored_by_the_conflict_scorer(base, case):
+    """Found by a hostile-input audit (session 19), both exit 1 before: a camera whose width and
+    height are half its images' (its keypoints lie outside its frame: one camera shared by
+    images of several sizes), and image names whose digits int() refuses (a circled digit,
+    which str.isdigit() accepts, and a run of 4,400 digits). Scored, nothing edited (a dry
+    run), the first said in a warning."""
+    space = Workspace(base)
+    try:
+        with sqlite3.connect(space.database) as db:
+            if case == "camera smaller than its images":
+                db.execute("UPDATE cameras SET width = width / 2, height = height / 2")
+            else:
+                for image_id, name in db.execute("SELECT image_id, name FROM images").fetchall():
+                    new = f"{image_id}\u2460{'7' * 4400}_{name}"
+                    db.execute("UPDATE images SET name = ? WHERE image_id = ?", (new, image_id))
+        db.close()
+        before = space.snapshot()
+        code, stderr = run_cli(space.database, "--scorer", "conflict", "--dry-run")
+        assert code == 0, stderr
+        assert space.snapshot() == before
+        warned = "outside their camera's width x height" in stderr
+        assert warned == (case == "camera smaller than its images")
+    finally:
+        space.close()
+
+
 odd_path = st.sampled_from(
     [
         "{db}",

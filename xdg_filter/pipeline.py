@@ -102,7 +102,7 @@ def run(
     except KeyboardInterrupt:
         raise Interrupted(interrupted_message(options, edit, mark)) from None
 
-    warnings = [*decision.warnings, *output_warnings, *mapped.warnings]
+    warnings = [*scored.scores.warnings, *decision.warnings, *output_warnings, *mapped.warnings]
     if listed.note:
         warnings.append(listed.note)
     if edit is not None and (links := hard_links(options.database)) > 1:

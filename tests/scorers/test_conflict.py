@@ -122,6 +122,53 @@ def test_the_capture_order_is_the_natural_order_of_the_names():
     assert capture_order([]).tolist() == []
 
 
+def test_the_capture_order_reads_any_name_a_database_can_hold():
+    """Digit runs of any length and script compare by value (no int(): it refuses past 4,300
+    digits); characters that look like digits but are not decimal (superscripts, circled
+    numbers: str.isdigit() says yes, int() says no) compare as text."""
+    long_run = "7" * 5000
+    names = [
+        "x1\u2460" + "00",
+        "x1\u00b2",
+        "p" + long_run,
+        "p8",
+        "img_\u0661\u0660",
+        "img_\u0669",
+        "12",
+    ]
+    order = [names[k] for k in capture_order(names)]
+    assert order == [
+        "12",
+        "img_\u0669",
+        "img_\u0661\u0660",
+        "p8",
+        "p" + long_run,
+        "x1\u00b2",
+        "x1\u246000",
+    ]
+    assert sorted(capture_order(names).tolist()) == list(range(len(names)))
+
+
+def test_an_observation_outside_its_camera_frame_is_placed_in_a_cell_at_the_frame_edge():
+    """A camera smaller than its images (keypoints past its width or height, or at negative
+    positions) must not carry an observation into another image's cells, or past the last."""
+    camera = pycolmap.Camera.create_from_model_id(
+        1, pycolmap.CameraModelId.PINHOLE, 500.0, 640, 480
+    )
+    points = np.random.default_rng(2).uniform(-0.3, 0.3, (60, 3))
+    view = array_view(camera, [(0, -8, 0.5), (1, -8, 0.5), (2, -8, 0.5)], points)
+    view.obs_xy[:20] = [-35.0, 700.0]  # image 0: left of and below its frame
+    view.obs_xy[-20:] = [900.0, -1.0]  # image 2 (the last): right of and above it
+    assert view.outside_frame().sum() == 40
+    scorer = ConflictScorer()
+    scorer._cache = {}
+    own, num_cells, offsets = scorer._grids(view)
+    assert np.all(own >= offsets[view.obs_image]) and np.all(own < offsets[view.obs_image + 1])
+    assert own.max() < num_cells
+    inside = ~view.outside_frame()
+    assert np.array_equal(view.obs_xy_in_frame()[inside], view.obs_xy[inside])
+
+
 def test_the_photos_between_two_unused_pairs_of_the_capture_order_are_a_candidate():
     """A ring of 16 photos taken in order (named shuffled, ordered by name): the pairs of
     photos taken one after the other are all used but two, (3, 4) and (11, 12), which the

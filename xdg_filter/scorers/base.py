@@ -34,11 +34,14 @@ class PairScores:
 
     ``unscored`` lists candidates the scorer could not score (for example an unreadable image
     under ``--skip-unreadable``) with the reason; the pipeline keeps those pairs untouched and
-    lists them in the report.
+    lists them in the report. ``warnings``: what the scorer noticed about its input that
+    the user should know (printed with the summary, listed in ``--json``).
     """
 
     p_match: dict[int, float]
     unscored: dict[int, str] = field(default_factory=dict)
+    # What the user should know about the input, for the summary (the pipeline prints them).
+    warnings: list[str] = field(default_factory=list)
 
 
 @runtime_checkable

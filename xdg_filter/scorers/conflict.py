@@ -282,7 +282,15 @@ class ConflictScorer:
         details["seconds"] = round(time.perf_counter() - start, 3)
         details["looked_at"] = looked_at(details, len(pairs))
         self.details = details
-        return PairScores(p_match=p)
+        warnings = []
+        if outside := details["rounds"][0].get("observations_outside_frame"):
+            warnings.append(
+                f"{outside} keypoint(s) that the conflict scorer's first model observes lie "
+                "outside their camera's width x height (a camera whose size is not its "
+                "images', e.g. one camera shared by images of several sizes): the scorer "
+                "judged them at the frame's edge; check the cameras table"
+            )
+        return PairScores(p_match=p, warnings=warnings)
 
     # -- the method -----------------------------------------------------------------------------
 
@@ -378,9 +386,11 @@ class ConflictScorer:
         p = {pid: 1.0 for pid, _, _ in pairs}
         judged, splits_taken, relocated, inside_removed = set(), [], [], 0
         restored: set[int] = set()
+        outside = 0
         for rec in models:
             view = rec if isinstance(rec, ModelView) else ModelView.from_reconstruction(rec)
             self._cache: dict = {}
+            outside += int(view.outside_frame().sum())
             inside = pairs_inside(view, pairs)
             if not inside:
                 continue
@@ -461,6 +471,7 @@ class ConflictScorer:
             "misplaced_images": relocated,
             "contradicted_inside": inside_removed,
             "restored_pair_ids": sorted(restored),
+            "observations_outside_frame": outside,
         }
         return p, details
 
@@ -681,8 +692,9 @@ class ConflictScorer:
             counts = ((view.sizes[:, 1] // sizes).astype(np.int64) + 1) * widths
             offsets = np.concatenate([[0], np.cumsum(counts)])
             rows = view.obs_image
-            own = (view.obs_xy[:, 1] // sizes[rows]).astype(np.int64) * widths[rows] + (
-                view.obs_xy[:, 0] // sizes[rows]
+            xy = view.obs_xy_in_frame()  # an observation outside the frame: at its edge
+            own = (xy[:, 1] // sizes[rows]).astype(np.int64) * widths[rows] + (
+                xy[:, 0] // sizes[rows]
             ).astype(np.int64)
             self._cache["grids"] = (own + offsets[rows], int(offsets[-1]), offsets)
         return self._cache["grids"]

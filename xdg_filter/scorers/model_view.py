@@ -83,6 +83,20 @@ class ModelView:
         rotation, translation = self.cam_from_world[:, :, :3], self.cam_from_world[:, :, 3]
         return -np.einsum("nji,nj->ni", rotation, translation)
 
+    def outside_frame(self) -> np.ndarray:
+        """Which observations lie outside their camera's frame (0 <= x < width, 0 <= y <
+        height): a camera whose size is not its images' (a camera shared by images of several
+        sizes, or recorded before they were resized). pycolmap maps them all the same."""
+        size = self.sizes[self.obs_image]
+        xy = self.obs_xy
+        return (xy[:, 0] < 0) | (xy[:, 1] < 0) | (xy[:, 0] >= size[:, 0]) | (xy[:, 1] >= size[:, 1])
+
+    def obs_xy_in_frame(self) -> np.ndarray:
+        """Every observation's position, those outside their camera's frame moved to its
+        nearest edge (a grid of the frame's cells can place each of them)."""
+        size = self.sizes[self.obs_image]
+        return np.clip(self.obs_xy, 0.0, np.nextafter(size, 0.0))
+
     def observations(self, row: int) -> slice:
         return slice(int(self.starts[row]), int(self.starts[row + 1]))
 

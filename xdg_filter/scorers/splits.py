@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import itertools
 import re
+import unicodedata
 
 import numpy as np
 
@@ -150,12 +151,24 @@ def tree_middle(
 
 def capture_order(names) -> np.ndarray:
     """Indices of ``names`` in the order the photos were most likely taken: natural order of
-    their names (``IMG_9`` before ``IMG_10``), the order cameras and phones number them."""
+    their names (``IMG_9`` before ``IMG_10``), the order cameras and phones number them.
+
+    A run of decimal digits (any script's: ``\\d``) compares by its value, without ``int()``:
+    by its length without leading zeros, then digit by digit, so a run of any length sorts (past
+    4,300 digits ``int()`` refuses). Other characters, ``²`` or ``①`` too, compare as text."""
 
     def key(name: str):
-        return [(0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", name)]
+        runs = re.split(r"(\d+)", name)  # text, digits, text, ...: like compares with like
+        return [digit_run_key(t) if k % 2 else t for k, t in enumerate(runs)]
 
     return np.array(sorted(range(len(names)), key=lambda k: (key(names[k]), names[k])), np.int64)
+
+
+def digit_run_key(digits: str) -> tuple[int, str]:
+    """A run of decimal digits (of any script) as (number of digits, ASCII digits), leading
+    zeros dropped: compares as the run's value does."""
+    value = "".join(str(unicodedata.decimal(c)) for c in digits).lstrip("0")
+    return len(value), value
 
 
 def sequence_breaks(
