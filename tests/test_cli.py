@@ -329,6 +329,31 @@ def test_locked_database_gives_its_exit_code_and_is_unchanged(synthetic, scores_
     assert row_hashes(synthetic.database) == before
 
 
+def test_a_locked_undo_log_gives_the_locked_exit_code_and_changes_nothing(synthetic, scores_file):
+    """Another process inside a transaction on the undo log (an SQLite browser, a script):
+    wait, then exit 6 saying so (session 19's audit: it was exit 10, "move it aside", which
+    would throw away the rows of earlier runs)."""
+    database = synthetic.database
+    for args in (["--scores", scores_file], ["--undo"]):  # leaves a log, the pairs restored
+        assert xdg_process(database, *args).returncode == 0
+    log = database.with_name(database.name + ".xdg-undo.sqlite")
+    before = row_hashes(database), file_hash(log)
+    holder = hold_write_lock(log)
+    try:
+        runs = [
+            xdg_process(database, *args, "--lock-timeout", "0.2")
+            for args in (["--scores", scores_file], ["--undo"])
+        ]
+    finally:
+        holder.kill()
+        holder.wait()
+    for run in runs:
+        assert run.returncode == ExitCode.DATABASE_LOCKED, run.stderr
+        assert "the undo log is locked by another process" in run.stderr
+        assert "Traceback" not in run.stderr and "aside" not in run.stderr
+    assert (row_hashes(database), file_hash(log)) == before
+
+
 def test_missing_image_folder_is_an_error(synthetic, scores_file, tmp_path):
     result = xdg(synthetic.database, "--scores", scores_file, "--images", tmp_path / "no-images")
     assert result.exit_code == ExitCode.IMAGES and "no-images" in result.stderr

@@ -145,6 +145,16 @@ def test_evaluate_pairs_with_labels_that_are_not_utf8_text_says_so(tmp_path):
     assert_evaluation_error(evaluate_labels(labels, tmp_path), "labels.txt: not UTF-8 text")
 
 
+def test_evaluate_pairs_reads_labels_saved_with_a_utf8_bom(tmp_path):
+    """Windows editors save UTF-8 with a BOM; the score files were read so already, the labels
+    named their first image with the invisible BOM in front (session 19's audit)."""
+    labels, scores = tmp_path / "labels.txt", tmp_path / "scores.tsv"
+    labels.write_text("a.jpg b.jpg 1\nc.jpg d.jpg 0\n", encoding="utf-8-sig")
+    scores.write_text(SCORES_TSV + "c.jpg\td.jpg\t0.1\t40\t2\n", encoding="utf-8")
+    result = xdg("evaluate", "pairs", labels, "--scores", scores)
+    assert result.exit_code == 0, result.stderr
+
+
 @pytest.mark.skipif(not Path("/proc/self/mem").is_file(), reason="needs Linux /proc")
 def test_evaluate_pairs_with_labels_that_cannot_be_read_says_so(tmp_path):
     # /proc/self/mem is a regular file whose first page is unmapped: reading it fails with EIO.

@@ -26,7 +26,10 @@ class ExitCode(IntEnum):
     DATABASE_MISSING = 3, "database missing"
     NOT_SQLITE = 4, "not an SQLite file (a folder, an empty or special file), or a corrupt one"
     NOT_COLMAP = 5, "not a COLMAP database, or content it will not edit (see the message)"
-    DATABASE_LOCKED = 6, "database locked by another process (waited --lock-timeout)"
+    DATABASE_LOCKED = (
+        6,
+        "database, or its undo log, locked by another process (waited --lock-timeout)",
+    )
     DATABASE_READ_ONLY = 7, "database or its folder read-only; use --dry-run"
     IMAGES = 8, "image folder missing, an image missing, unreadable or outside --images"
     SCORES = 9, "a score file that cannot be read or does not match the database"

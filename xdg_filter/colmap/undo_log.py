@@ -37,7 +37,7 @@ from pathlib import Path
 
 from xdg_filter.colmap.database import CONFIG_DEGENERATE, MAX_IMAGE_ID, ColmapDatabase
 from xdg_filter.colmap.sqlite_files import is_read_only
-from xdg_filter.errors import DiskFull, UndoError
+from xdg_filter.errors import DatabaseLocked, DiskFull, UndoError
 
 UNDO_SUFFIX = ".xdg-undo.sqlite"
 LOCK_SUFFIX = ".xdg-undo.lock"
@@ -165,6 +165,12 @@ class UndoLog:
             log.conn.execute("SELECT count(*) FROM undo.sqlite_master").fetchone()
         except (sqlite3.DatabaseError, UnicodeDecodeError) as err:  # a name not UTF-8: damage
             log.detach()
+            if "locked" in str(err) or "busy" in str(err):
+                raise DatabaseLocked(
+                    f"{path}: the undo log is locked by another process (an SQLite browser, a "
+                    "script, another run?); nothing was changed. Wait for it, or close it, and "
+                    "try again (keep the log: it holds the rows of earlier runs)"
+                ) from err
             if "full" in str(err) or "disk I/O" in str(err):
                 raise DiskFull(
                     f"{path}: cannot write the undo log ({err}): is the disk full? Nothing was "

@@ -72,7 +72,7 @@ def read_labelled_pairs(path: str | Path) -> list[LabelledPair]:
 
 def _text_rows(path: Path) -> Iterable[tuple[Sequence[object], str]]:
     try:
-        with open(path, encoding="utf-8") as file:
+        with open(path, encoding="utf-8-sig") as file:
             for number, raw in enumerate(file, start=1):
                 line = raw.strip()
                 if not line or line.startswith("#"):
@@ -81,8 +81,8 @@ def _text_rows(path: Path) -> Iterable[tuple[Sequence[object], str]]:
                 yield [f.strip() for f in fields], f"{path}:{number}"
     except UnicodeDecodeError as err:
         raise EvaluationError(
-            f"{path}: not UTF-8 text (expected lines 'image1 image2 label', or a .npy pair list "
-            "named *.npy)"
+            f"{path}: not UTF-8 text (expected lines 'image1 image2 label', with or without a "
+            "BOM, or a .npy pair list named *.npy)"
         ) from err
     except OSError as err:
         raise EvaluationError(f"{path}: cannot read ({err.strerror or err})") from err
