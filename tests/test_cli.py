@@ -20,7 +20,7 @@ def test_help_explains_threshold_direction_and_exit_codes():
     text = " ".join(result.stdout.split())
     assert "p(match) < --threshold" in text
     assert "a HIGHER threshold removes MORE pairs" in text
-    assert "6 database locked" in text
+    assert "6 database, or its undo log, locked" in text
 
 
 def test_json_report_has_the_documented_schema(synthetic, scores_file, tmp_path):

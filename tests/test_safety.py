@@ -614,6 +614,33 @@ def test_ctrl_c_after_a_committed_edit_or_undo_says_it_committed(synthetic, scor
     assert result.returncode == ExitCode.UNDO and "nothing to undo" in result.stderr
 
 
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_once_the_run_has_ended_leaves_its_exit_status(synthetic, scores_file, signum):
+    """Session 19's audit: SIGTERM or Ctrl-C a few milliseconds after the summary (the command
+    returned, the process shutting down) gave exit 1 with click's "Aborted!", a KeyboardInterrupt
+    traceback, or death by the signal (143 from a shell). The run stands: exit 0."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "xdg_filter", str(synthetic.database), "--scores", str(scores_file)],
+        env={**os.environ, "XDG_FILTER_PAUSE": "after-command:4"},
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    lines = []
+    for line in proc.stderr:  # the summary's edit line: the command is about to return
+        lines.append(line)
+        if line.lstrip().startswith("edit"):
+            break
+    time.sleep(1.0)  # into the pause after the command returned
+    proc.send_signal(signum)
+    time.sleep(0.2)
+    proc.send_signal(signum)
+    _, rest = proc.communicate(timeout=60)
+    stderr = "".join(lines) + rest
+    assert proc.returncode == 0, stderr
+    assert "Traceback" not in stderr and "Aborted" not in stderr and "interrupted" not in stderr
+    result = xdg_process(synthetic.database, "--undo")
+    assert result.returncode == 0 and "restored 4 pair(s)" in result.stderr
+
+
 def test_a_full_disk_during_the_edit_is_a_clean_error_and_nothing_is_edited(synthetic, scores_file):
     before = row_hashes(synthetic.database)
     result = subprocess.run(

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
-import os
 import signal
-import sys
 from pathlib import Path
 
 import click
@@ -77,6 +74,10 @@ Other commands: demo, report, evaluate pairs, evaluate model, weights, train
 """
 
 
+DATABASE_KEY = "xdg_filter.database"  # click's meta (shared by nested contexts): the filter's
+CONSOLE = {"script": False}  # run as the console script (run_cli), not main() from a program
+
+
 class FilterGroup(click.Group):
     """``xdg-filter DATABASE ...`` runs the filter; ``xdg-filter demo ...`` a subcommand."""
 
@@ -97,39 +98,47 @@ class FilterGroup(click.Group):
             return super().invoke(ctx)
         except KeyboardInterrupt:
             # The filter says what an interrupt left itself; the other commands (demo,
-            # evaluate, train, report, weights) got click's "Aborted!" and exit 1.
-            fail(Interrupted("interrupted"))
+            # evaluate, train, report, weights) got click's "Aborted!" and exit 1. One that
+            # lands after the filter's own handler (its summary printed) says what committed.
+            database = ctx.meta.get(DATABASE_KEY)
+            last = None if database is None else committed_here(0, database)
+            fail(Interrupted("interrupted" if last is None else last.interrupted()))
+        finally:
+            # The exit status is decided (the command returned, or failed with its code): a
+            # Ctrl-C or SIGTERM from here to the end of the process must not change it.
+            # Ignored, not handled: CPython puts a Python handler back to the default when it
+            # shuts down, and a signal then ended a successful run by SIGTERM (exit 143).
+            # Only in the console script: a program calling main() keeps its own handlers.
+            if CONSOLE["script"]:
+                ignore_interrupts()
+                pause_point("after-command")  # a test signals the process here
 
 
 def run_cli() -> None:
     """The console script (and ``python -m xdg_filter``): the command, then an exit that a
     Ctrl-C cannot turn into a failure. Once the command has decided its exit status, an
     interrupt during interpreter shutdown printed a traceback from torch's finalisers, or
-    ended the process by SIGINT after a run that had succeeded; now it exits at once with the
-    status decided (the output flushed first).
+    ended the process by SIGINT or SIGTERM after a run that had succeeded (CPython sets a
+    Python handler back to the default as it shuts down); now both are ignored from the moment
+    the command returns or fails (:class:`FilterGroup`), and the process ends with its status.
 
     SIGTERM (``kill``, ``timeout``, a scheduler cancelling the job) is handled as a Ctrl-C:
     pycolmap's logging library dumped a C++ stack trace for it and left the scorer's private
     copies behind in the temporary folder; now the run stops at the next check (pycolmap's
     mapper checks while it works), cleans up, and says exactly what had committed (exit 130).
     """
-    status = 1
     terminate_as_interrupt()
+    CONSOLE["script"] = True
     try:
         main()
-        status = 0
-    except SystemExit as done:
-        status = done.code if isinstance(done.code, int) else (0 if done.code is None else 1)
-        raise
     finally:
+        ignore_interrupts()  # as FilterGroup.invoke does, for a usage error before any command
 
-        def exit_now(*_):
-            for stream in (sys.stdout, sys.stderr):
-                with contextlib.suppress(Exception):
-                    stream.flush()
-            os._exit(status)
 
-        signal.signal(signal.SIGINT, exit_now)
+def ignore_interrupts() -> None:
+    """SIGINT and SIGTERM are ignored from now on: the run's exit status is decided."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)
 
 
 def terminate_as_interrupt() -> None:
@@ -314,6 +323,7 @@ def filter_command(database, **kw) -> None:
     """Parse, then hand over to the handler of the mode asked for."""
     quiet, as_json = kw.pop("quiet"), kw.pop("as_json")
     mark = commit_mark()
+    click.get_current_context().meta[DATABASE_KEY] = database  # for FilterGroup.invoke
     check_usage(kw)
     try:
         if kw["do_undo"]:
