@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import re
 import sqlite3
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -138,6 +140,35 @@ def test_thumbnails_are_at_most_640_pixels_and_made_once_per_image_content(
         assert max(cv2.imread(str(thumb)).shape[:2]) <= 640
     again = write_report(report, images, tmp_path / "report")
     assert again.thumbnails_made == 0 and again.thumbnails_reused == first.thumbnails_made
+
+
+def test_a_thumbnail_that_cannot_be_written_leaves_no_temporary_behind(tmp_path):
+    """Session 19's audit: on a full disk the report's thumbnails left zero-size or partial
+    ``*.part.jpg`` files in the report folder. A child process whose files may not grow past
+    2 kB (EFBIG, as a full disk fails) makes one: an OSError, and nothing left."""
+    images = tmp_path / "images"
+    images.mkdir()
+    noise = np.random.default_rng(0).integers(0, 255, (300, 400, 3), dtype=np.uint8)
+    assert write_image(images / "a.png", noise)
+    script = (
+        "import resource, signal, sys\n"
+        "from pathlib import Path\n"
+        "from xdg_filter.html_report.pictures import Thumbnails\n"
+        "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (2000, 2000))\n"
+        "thumbs = Thumbnails(Path(sys.argv[1]), Path(sys.argv[2]))\n"
+        "try:\n"
+        "    thumbs['a.png']\n"
+        "except OSError as err:\n"
+        "    print('failed:', err)\n"
+    )
+    folder = tmp_path / "report" / "thumbs"
+    run = subprocess.run(
+        [sys.executable, "-c", script, str(images), str(folder)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert run.returncode == 0 and run.stdout.startswith("failed:"), run.stdout + run.stderr
+    assert sorted(p.name for p in folder.iterdir()) == []
 
 
 @pytest.mark.parametrize("side", ["", "-wal", "-shm", "-journal", ".xdg-undo.sqlite"])

@@ -92,8 +92,12 @@ class Thumbnails:
             image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
         self.folder.mkdir(parents=True, exist_ok=True)
         partial = target.with_name(f"{target.stem}.{threading.get_ident()}.part.jpg")
-        write_jpeg(partial, image)
-        partial.replace(target)  # a killed run leaves no truncated thumbnail under its hash
+        try:
+            write_jpeg(partial, image)
+            partial.replace(target)  # a killed run leaves no truncated thumbnail under its hash
+        except BaseException:
+            partial.unlink(missing_ok=True)  # a full disk: no half-written temporary either
+            raise
         with self._lock:
             self.made += 1
         return Thumbnail(relative)
