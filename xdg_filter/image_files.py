@@ -18,10 +18,10 @@ import numpy as np
 
 def read_image(path: str | Path, flags: int = cv2.IMREAD_COLOR) -> np.ndarray | None:
     """As ``cv2.imread(path, flags)``: the decoded image, or None when the file cannot be read
-    or decoded."""
+    (a file larger than the memory too) or decoded."""
     try:
         data = np.fromfile(Path(path), dtype=np.uint8)
-    except (OSError, ValueError):
+    except (OSError, ValueError, MemoryError):  # MemoryError: a file larger than the memory
         return None
     if data.size == 0:
         return None

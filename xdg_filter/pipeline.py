@@ -162,6 +162,12 @@ def write_html_report(report: Report, images: Path | None, folder: Path) -> None
     except OSError as err:
         del report.outputs["report"]
         report.warnings.append(f"the HTML report could not be written to {folder}: {err}")
+    except Exception as err:  # after the edit: the summary and the undo command must print
+        del report.outputs["report"]
+        report.warnings.append(
+            f"the HTML report could not be written to {folder} (an internal error, please "
+            f"report it: {type(err).__name__}: {err}); the run itself stands"
+        )
 
 
 def interrupted_message(options: FilterOptions, edit: EditResult | None, mark: int = 0) -> str:

@@ -142,6 +142,55 @@ def test_thumbnails_are_at_most_640_pixels_and_made_once_per_image_content(
     assert again.thumbnails_made == 0 and again.thumbnails_reused == first.thumbnails_made
 
 
+def test_an_image_past_pillows_pixel_limit_gets_its_thumbnail(tmp_path, monkeypatch):
+    """Session 19's audit: a 20000 x 20000 PNG (small on disk) made Pillow's header read raise
+    DecompressionBombError, which is no OSError: exit 1, after the edit had committed. Pillow's
+    own limit, lowered here so that a 400 x 300 image passes it twice over."""
+    from PIL import Image
+
+    from xdg_filter.html_report.pictures import Thumbnails
+
+    images = tmp_path / "images"
+    images.mkdir()
+    assert write_image(images / "a.png", np.full((300, 400, 3), 90, np.uint8))
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 20_000)
+    thumb = Thumbnails(images, tmp_path / "report" / "thumbs")["a.png"]
+    assert thumb.file is not None, thumb.problem
+
+
+@pytest.mark.skipif(not Path("/proc/self/mem").is_file(), reason="needs Linux /proc")
+def test_an_image_that_cannot_be_read_gets_a_placeholder_not_a_lost_report(tmp_path):
+    """Session 19's audit: an unreadable image (no permission; here an I/O error: a link to
+    /proc/self/mem, whose first page is unmapped) dropped the whole report, and `xdg-filter
+    report` blamed its output (exit 15)."""
+    from xdg_filter.html_report.pictures import Thumbnails
+
+    images = tmp_path / "images"
+    images.mkdir()
+    (images / "a.png").symlink_to("/proc/self/mem")
+    thumb = Thumbnails(images, tmp_path / "report" / "thumbs")["a.png"]
+    assert thumb.file is None and "cannot be read" in thumb.problem
+
+
+def test_an_image_file_larger_than_the_memory_is_unreadable_not_a_crash(tmp_path):
+    """Session 19's audit: a 30 GB (sparse) file under an image's name: numpy's MemoryError
+    escaped read_image (exit 1 for the XDG scorer and the report). A child whose address
+    space is capped at 3 GiB reads a 16 GiB sparse file."""
+    big = tmp_path / "big.png"
+    with open(big, "wb") as file:
+        file.truncate(16 << 30)  # sparse: no disk space used
+    script = (
+        "import resource, sys\n"
+        "from xdg_filter.image_files import read_image\n"
+        "resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))\n"
+        "print(read_image(sys.argv[1]))\n"
+    )
+    run = subprocess.run(
+        [sys.executable, "-c", script, str(big)], capture_output=True, text=True, timeout=120
+    )
+    assert run.returncode == 0 and run.stdout.strip() == "None", run.stdout + run.stderr
+
+
 def test_a_thumbnail_that_cannot_be_written_leaves_no_temporary_behind(tmp_path):
     """Session 19's audit: on a full disk the report's thumbnails left zero-size or partial
     ``*.part.jpg`` files in the report folder. A child process whose files may not grow past

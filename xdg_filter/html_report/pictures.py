@@ -77,7 +77,10 @@ class Thumbnails:
         path = self.images / name
         if not path.is_file():
             return Thumbnail(None, f"{path} not found")
-        target = self.folder / f"{file_fingerprint(path)}.jpg"
+        try:
+            target = self.folder / f"{file_fingerprint(path)}.jpg"
+        except OSError as err:  # unreadable (permissions, an I/O error): an input's problem
+            return Thumbnail(None, f"{path} cannot be read ({err.strerror or err})")
         relative = f"{self.folder.name}/{target.name}"
         if target.is_file():
             with self._lock:
@@ -111,6 +114,8 @@ def _decode_at_least(path: Path, edge: int) -> np.ndarray | None:
     try:
         with Image.open(path) as header:
             long_side = max(header.size)
+    except Image.DecompressionBombError:
+        long_side = 1 << 30  # past Pillow's pixel limit (a 20000 x 20000 PNG): the 1/8 decode
     except (OSError, ValueError):
         long_side = 0
     for factor, reduced in (
