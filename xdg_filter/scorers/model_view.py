@@ -87,9 +87,7 @@ class ModelView:
         """Which observations lie outside their camera's frame (0 <= x < width, 0 <= y <
         height): a camera whose size is not its images' (a camera shared by images of several
         sizes, or recorded before they were resized). pycolmap maps them all the same."""
-        size = self.sizes[self.obs_image]
-        xy = self.obs_xy
-        return (xy[:, 0] < 0) | (xy[:, 1] < 0) | (xy[:, 0] >= size[:, 0]) | (xy[:, 1] >= size[:, 1])
+        return ~in_frame(self.obs_xy, self.sizes[self.obs_image])
 
     def obs_xy_in_frame(self) -> np.ndarray:
         """Every observation's position, those outside their camera's frame moved to its
@@ -120,12 +118,17 @@ class ModelView:
             xy = np.asarray(self.cameras[row].img_from_cam(cam[front]), dtype=np.float64)
             keep = np.flatnonzero(front)
             if inside_only:
-                w, h = self.sizes[row]
-                inside = (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
+                inside = in_frame(xy, self.sizes[row])
                 keep, xy = keep[inside], xy[inside]
             out[keep] = xy
         depth = np.where(np.isfinite(out[:, 0]), cam[:, 2], np.nan)
         return out, depth
+
+
+def in_frame(xy: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Which pixel positions ``xy`` (N, 2) lie in a frame of ``size`` (width, height; one, or
+    one per position): 0 <= x < width and 0 <= y < height."""
+    return np.all((xy >= 0) & (xy < size), axis=1)
 
 
 def cell_index(xy: np.ndarray, size: float, cells_w: int) -> np.ndarray:
