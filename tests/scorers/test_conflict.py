@@ -108,45 +108,39 @@ def test_the_candidate_splits_hold_the_ring_half_once_and_no_split_twice():
     assert candidate_sides(3, np.zeros((0, 2), dtype=np.int64), np.zeros(0), 64, 8) == []
 
 
-def test_the_capture_order_is_the_natural_order_of_the_names():
-    names = ["IMG_10.jpg", "IMG_9.jpg", "IMG_100.jpg", "b/IMG_1.jpg", "a/IMG_2.jpg", "IMG_09.jpg"]
-    order = [names[k] for k in capture_order(names)]
-    assert order == [
+# The capture order is the natural order of the names; digit runs of any length and script
+# compare by value (no int(): it refuses past 4,300 digits), and characters that look like
+# digits but are not decimal (superscripts, circled numbers: str.isdigit() says yes, int()
+# says no) compare as text.
+CAPTURE_ORDERS = {
+    "natural order": [
         "IMG_09.jpg",
         "IMG_9.jpg",
         "IMG_10.jpg",
         "IMG_100.jpg",
         "a/IMG_2.jpg",
         "b/IMG_1.jpg",
-    ]
-    assert capture_order([]).tolist() == []
-
-
-def test_the_capture_order_reads_any_name_a_database_can_hold():
-    """Digit runs of any length and script compare by value (no int(): it refuses past 4,300
-    digits); characters that look like digits but are not decimal (superscripts, circled
-    numbers: str.isdigit() says yes, int() says no) compare as text."""
-    long_run = "7" * 5000
-    names = [
-        "x1\u2460" + "00",
-        "x1\u00b2",
-        "p" + long_run,
-        "p8",
-        "img_\u0661\u0660",
-        "img_\u0669",
-        "12",
-    ]
-    order = [names[k] for k in capture_order(names)]
-    assert order == [
+    ],
+    "any name a database can hold": [
         "12",
         "img_\u0669",
         "img_\u0661\u0660",
         "p8",
-        "p" + long_run,
+        "p" + "7" * 5000,
         "x1\u00b2",
         "x1\u246000",
-    ]
-    assert sorted(capture_order(names).tolist()) == list(range(len(names)))
+    ],
+    "no names": [],
+}
+
+
+@pytest.mark.parametrize("case", sorted(CAPTURE_ORDERS))
+def test_the_capture_order_is_the_natural_order_of_the_names(case):
+    expected = CAPTURE_ORDERS[case]
+    names = expected[::-2] + expected[-2::-2]  # the same names in another order
+    order = capture_order(names)
+    assert [names[k] for k in order] == expected
+    assert sorted(order.tolist()) == list(range(len(names)))
 
 
 def test_an_observation_outside_its_camera_frame_is_placed_in_a_cell_at_the_frame_edge():
