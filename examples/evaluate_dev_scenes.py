@@ -73,13 +73,16 @@ SENSITIVITY = {
     "max_depth": (4, 2, 6),
     "conflict_window": (0.06, 0.03, 0.09),
     "max_rounds": (3, 2, 5),
+    "max_retries": (8, 4, 12),
     # A ratio above 1: -/+50 % of its margin above 1.
     "relocalise_ratio": (1.5, 1.25, 1.75),
     "transfer_error": (4.0, 2.0, 6.0),
     "contradicted_share": (0.5, 0.25, 0.75),
-    # Rules, not numbers: on and off (max_view_angle: off by default, on at 40 degrees).
+    # Rules, not numbers: on and off (max_view_angle: off by default, on at 40 degrees;
+    # verify_splits: the whole models' splits by default, every split, or none).
     "keep_across": (True, False),
     "max_view_angle": (None, 40.0),
+    "verify_splits": ("top", "all", None),
 }
 
 
@@ -256,7 +259,8 @@ def sensitivity_row(demo: DemoScene, workdir: Path) -> dict:
             settings = {} if value == default else {name: value}
             scorer = ConflictScorer(**settings)
             p, _ = scorer.score_rounds(demo.database_path, demo.image_path, pairs, inliers, first)
-            shown = str(value) if isinstance(value, bool) else f"{value:g}"
+            number = isinstance(value, int | float) and not isinstance(value, bool)
+            shown = f"{value:g}" if number else str(value)  # True, "all", None as they are
             key = "default" if value == default else f"{name}={shown}"
             row[key] = judge(demo, removed_by(p), workdir)["verdict"]
     return row

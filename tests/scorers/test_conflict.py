@@ -18,6 +18,7 @@ from xdg_filter.scorers import ScorerOptions, make_scorer
 from xdg_filter.scorers.base import ScoringInputs
 from xdg_filter.scorers.conflict import (
     ConflictScorer,
+    first_reconstruction,
     maximum_spanning_tree,
     pairs_inside,
     rays_between,
@@ -654,6 +655,93 @@ def test_the_correct_model_contradicts_the_doppelganger_pairs_and_no_true_pair(
     assert below >= 0.95 * len(doppelgangers)
 
 
+@pytest.fixture(scope="module")
+def turntable_fold(turntable):
+    """The turntable's first (folded) model and the splits the scorer takes in it, as step 6
+    records them: (measure, image ids of one side, of the other, conflict)."""
+    models, _ = first_reconstruction(turntable.database_path, turntable.image_path)
+    pairs = [
+        (c.pair_id, c.image_id1, c.image_id2) for c in _inputs(turntable.database_path).candidates
+    ]
+    _, details = ConflictScorer().score_models(models, pairs, _all_inliers(turntable.database_path))
+    return models, pairs, details["taken_groups"]
+
+
+@pytest.mark.slow
+def test_the_folds_split_is_confirmed_by_the_correct_model_and_refuted_by_the_fold(
+    turntable, turntable_known, turntable_fold
+):
+    """Step 6's check: the fold's two groups, in a model that places them correctly, no longer
+    claim the same places (their conflict falls); checked against the folded model itself the
+    conflict does not fall (it is the same): refuted. Groups that no model holds together
+    (here: images of neither side registered) are refuted too, with no conflict after."""
+    models, pairs, taken = turntable_fold
+    inliers = _all_inliers(turntable.database_path)
+    (fold,) = taken
+    measure, ids_a, ids_b, conflict = fold
+    assert conflict > 0.9 and len(ids_a) + len(ids_b) == len(turntable.images)
+    scorer = ConflictScorer()
+    correct = ModelView.from_reconstruction(turntable_known)
+    assert scorer.refuted_splits([correct], pairs, inliers, taken) == []
+    folded = [ModelView.from_reconstruction(m) for m in models]
+    ((bar, record),) = scorer.refuted_splits(folded, pairs, inliers, taken)
+    assert bar == measure
+    assert record == {
+        "images": [len(ids_a), len(ids_b)],
+        "conflict": round(conflict, 3),
+        "after": round(conflict, 3),
+    }
+    elsewhere = (measure, [10_001, 10_002], [10_003, 10_004], conflict)
+    ((_, apart),) = scorer.refuted_splits([correct], pairs, inliers, [elsewhere])
+    assert apart["after"] is None
+
+
+@pytest.mark.slow
+def test_no_split_as_weak_as_a_refuted_one_is_taken_again(turntable, turntable_fold):
+    """The bar (step 6): once a split was refuted, every split whose bound is at most its bound
+    is passed over -- the fold's split of the turntable's first model too when the bar is
+    its bound; just below it, it is taken as before."""
+    models, pairs, taken = turntable_fold
+    inliers = _all_inliers(turntable.database_path)
+    ((measure, *_),) = taken
+    scorer = ConflictScorer()
+    scorer._bar = measure
+    _, details = scorer.score_models(models, pairs, inliers)
+    assert details["taken_groups"] == [] and details["splits"] == []
+    scorer._bar = measure - 1e-6
+    _, details = scorer.score_models(models, pairs, inliers)
+    assert [t[0] for t in details["taken_groups"]] == [measure]
+
+
+@pytest.mark.slow
+def test_only_the_splits_of_whole_models_are_checked_unless_every_split_is_asked_for(
+    turntable, turntable_fold
+):
+    """``verify_splits``: "top" (the default) records for step 6's check the splits of whole
+    models only, "all" every split taken, sub-splits of a side too, None none. On the
+    turntable's first model with ``min_conflict`` lowered to 0.25 the search also takes
+    sub-splits inside the fold's sides."""
+    models, pairs, _ = turntable_fold
+    inliers = _all_inliers(turntable.database_path)
+    recorded = {}
+    for mode in ("top", "all", None):
+        scorer = ConflictScorer(min_conflict=0.25, verify_splits=mode)
+        _, details = scorer.score_models(models, pairs, inliers)
+        recorded[mode] = details["taken_groups"]
+        assert len(details["splits"]) >= 2  # the fold's split and at least one inside a side
+        if mode == "all":
+            assert len(recorded[mode]) == len(details["splits"])
+    ((_, ids_a, ids_b, _),) = recorded["top"]
+    assert len(ids_a) + len(ids_b) == len(turntable.images)  # the whole model's split
+    assert recorded["all"][0] == recorded["top"][0]
+    assert recorded[None] == []
+
+
+def test_an_unknown_way_to_verify_splits_is_refused():
+    with pytest.raises(ValueError, match="verify_splits must be 'top', 'all' or None"):
+        ConflictScorer(verify_splits=True)
+
+
 def _moved_to_its_twins_place(turntable, rec):
     """The turntable's correct model with one image of copy A moved to its twin's place (the
     half turn, in the model's frame), observing nothing there; and every verified pair of the
@@ -809,6 +897,13 @@ def test_the_evidence_line_counts_the_images_explained_better_elsewhere_and_the_
     assert "2 split(s) cut, 1 of them along the capture order of the names (2 pair(s)" in (
         looked_at(details, 10)
     )
+    assert "2 mapping(s) of a private copy" in looked_at(details, 10)  # one per round
+    assert "refuted" not in looked_at(details, 10)
+    details["mappings"] = 4  # a round mapped again after a refuted split
+    details["refuted_splits"] = [{"images": [3, 3], "conflict": 0.4, "after": 0.9}]
+    line = looked_at(details, 10)
+    assert "4 mapping(s) of a private copy" in line
+    assert "; 1 split(s) refuted by the mapping after them and undone" in line
 
 
 def test_a_write_to_the_users_database_between_two_copies_is_refused(synthetic, tmp_path):
@@ -921,6 +1016,106 @@ def test_a_restored_pair_is_mapped_again_from_a_fresh_copy_and_the_others_stay_a
     assert list(scratch.iterdir()) == []
 
 
+class _Refuted(ConflictScorer):
+    """The conflict scorer whose first round takes a split (bound 0.3) that removes
+    ``first_removed``; the mapping after it refutes it (step 6's check, here by fiat: the real
+    check is tested on the turntable); judged again with the bar at 0.3, the first model gives
+    a stronger split (0.6) that removes ``then_removed`` instead, which the next mapping
+    confirms. Each call records the pairs it was given set aside, whether the model is the
+    first one, the bar, and the inliers the removed pairs still have in the private copy."""
+
+    def __init__(self, first_removed, then_removed, scratch):
+        super().__init__(max_rounds=3)
+        self.first_removed, self.then_removed, self.scratch = first_removed, then_removed, scratch
+        self.seen, self.checked, self.first_models = [], [], None
+
+    def in_copy(self) -> dict:
+        (copy,) = self.scratch.glob("xdg-conflict-*/database.db")
+        watched = set(self.first_removed) | set(self.then_removed)
+        with ColmapDatabase.open(copy, writable=False) as db:
+            return {
+                r.pair_id: len(r.inlier_matches)
+                for r in db.iter_two_view_geometries()
+                if r.pair_id in watched
+            }
+
+    def score_models(self, models, pairs, inliers, set_aside_pairs=()):
+        p, found = super().score_models(models, pairs, inliers, set_aside_pairs)
+        if self.first_models is None:
+            self.first_models = models
+        first = models is self.first_models
+        self.seen.append(([x[0] for x in set_aside_pairs], first, self._bar, self.in_copy()))
+        if first and self._bar < 0.3:
+            p.update({pid: 0.1 for pid in self.first_removed})
+            found["taken_groups"] = [(0.3, [1, 2], [3, 4], 0.4)]
+        elif first and self._bar < 0.6:
+            p.update({pid: 0.1 for pid in self.then_removed})
+            found["taken_groups"] = [(0.6, [1, 2], [5, 6], 0.7)]
+        return p, found
+
+    def refuted_splits(self, views, pairs, inliers, taken):
+        self.checked.append(([t[0] for t in taken], views is self.first_models, self.in_copy()))
+        return [
+            (measure, {"images": [2, 2], "conflict": conflict, "after": 0.9})
+            for measure, _, _, conflict in taken
+            if measure < 0.5
+        ]
+
+
+def test_a_refuted_split_is_undone_and_its_round_judged_again_from_a_fresh_copy(synthetic, scratch):
+    """Step 6's check through whole rounds (real mappings of private copies): the split of
+    round 1 is refuted by round 2's mapping, so round 1's model is judged again from round 1's
+    state with the bar at the refuted split's bound; the stronger split it then takes is
+    mapped from a fresh copy of the user's database, where the first split's pairs are alive
+    again and the new one's set aside; the next mapping confirms it and the rounds end. The
+    first split's pairs end kept, the user's file only read, no temporary folder left."""
+    digest = hashlib.sha256(synthetic.database.read_bytes()).hexdigest()
+    three = _three_true_pairs(synthetic)
+    first_removed, then_removed = three[:2], three[2:]
+    pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in _inputs(synthetic.database).candidates]
+    inliers = _all_inliers(synthetic.database)
+    scorer = _Refuted(first_removed, then_removed, scratch)
+    p, details = scorer.score_rounds(synthetic.database, None, pairs, inliers)
+    full = {pid: len(inliers[pid]) for pid in three}
+    (aside1, first1, bar1, copy1), (aside2, first2, bar2, _), (aside3, first3, bar3, copy3) = (
+        scorer.seen
+    )
+    assert first1 and aside1 == [] and bar1 == 0.0 and copy1 == full
+    # The second mapping, with the split's pairs set aside, checks the split: refuted.
+    (measures, on_first, copy_checked), (measures2, on_first2, _) = scorer.checked
+    assert measures == [0.3] and not on_first
+    assert all(copy_checked.get(pid, 0) == 0 for pid in first_removed)
+    # Round 1's model judged again from round 1's state (nothing set aside), the bar at 0.3.
+    assert first2 and aside2 == [] and bar2 == 0.3
+    # A fresh copy: the refuted split's pairs alive again, the new split's set aside.
+    assert not first3 and sorted(aside3) == sorted(then_removed) and bar3 == 0.3
+    assert all(copy3[pid] == full[pid] for pid in first_removed)
+    assert all(copy3.get(pid, 0) == 0 for pid in then_removed)
+    assert measures2 == [0.6] and not on_first2  # checked, confirmed
+    assert details["mappings"] == 3
+    assert [r["removed"] for r in details["rounds"]] == [1, 0]  # the refuted round is gone
+    assert details["refuted_splits"] == [{"images": [2, 2], "conflict": 0.4, "after": 0.9}]
+    assert all(p[pid] == 1.0 for pid in first_removed)
+    assert all(p[pid] < 0.8 for pid in then_removed)
+    assert hashlib.sha256(synthetic.database.read_bytes()).hexdigest() == digest
+    assert list(scratch.iterdir()) == []
+
+
+def test_without_verify_splits_no_split_is_checked_and_none_undone(synthetic, scratch):
+    """``verify_splits=False``: the same scorer keeps round 1's split; two mappings."""
+    three = _three_true_pairs(synthetic)
+    first_removed, then_removed = three[:2], three[2:]
+    pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in _inputs(synthetic.database).candidates]
+    scorer = _Refuted(first_removed, then_removed, scratch)
+    scorer.verify_splits = None
+    p, details = scorer.score_rounds(
+        synthetic.database, None, pairs, _all_inliers(synthetic.database)
+    )
+    assert details["refuted_splits"] == [] and details["mappings"] == 2
+    assert all(p[pid] < 0.8 for pid in first_removed)
+    assert all(p[pid] == 1.0 for pid in then_removed)
+
+
 def test_a_write_to_the_users_database_before_the_fresh_copy_stops_the_rounds(synthetic, scratch):
     """The fresh copy of a round that restores pairs must be the state first copied: another
     process's write since (here in the second round) stops the scorer with DatabaseChanged
@@ -951,6 +1146,11 @@ def test_a_write_to_the_users_database_before_the_fresh_copy_stops_the_rounds(sy
         conn.close()
     assert "another_tool" in tables
     assert list(scratch.iterdir()) == []
+
+
+def test_a_negative_number_of_retries_is_refused():
+    with pytest.raises(ValueError, match="max_retries must be >= 0"):
+        ConflictScorer(max_retries=-1)
 
 
 def test_a_relocalise_ratio_of_one_or_less_is_refused():

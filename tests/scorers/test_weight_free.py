@@ -61,5 +61,5 @@ def test_the_command_line_default_reports_the_scorer_that_ran(no_weights, synthe
     assert json.loads(result.stdout)["scorer"] == "conflict"
     assert "no XDG weights found" in result.stderr
     # What it looked at, and what it kept without judging, on the summary's evidence line.
-    assert "evidence    1 mapping round(s) of a private copy" in result.stderr
+    assert "evidence    1 mapping(s) of a private copy" in result.stderr
     assert "kept 0 it could not judge" in result.stderr

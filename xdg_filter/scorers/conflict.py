@@ -96,7 +96,20 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
 6. **Rounds**: the pairs below tau are set aside (DEGENERATE) in the private copy, which is
    mapped again, up to ``max_rounds`` times, until a round removes nothing and brings nothing
    back (step 7): a fold joined through several groups comes apart one layer per round
-   (duplicates seed 0 needed two).
+   (duplicates seed 0 needed two). **Each mapping checks the splits the round before took**
+   (``verify_splits``, session 20): a fold's two groups, mapped again without the pairs that
+   fused them, no longer claim the same places, so their conflict (the same images, every
+   candidate pair of them, :meth:`ConflictScorer.refuted_splits`) falls — on the rows of the
+   sensitivity table from 0.66-0.90 to 0.11-0.57, or no pair of them sees the other's
+   unique points at all. A split of a correctly placed part comes back as contradictory as
+   before or more (its pairs across gone, the two groups triangulate the points they shared
+   apart: 0.39 to 0.96, 0.51 to 0.90), or the groups come apart into different models. Such
+   a split is *refuted*: the round before is judged again on its own model, every split as
+   weak as the weakest refuted one (its bound) passed over from then on, and mapped again
+   from a fresh copy (up to ``max_retries`` times in all; the last round's splits, which no
+   mapping follows, stay unchecked). It is what lets a lowered ``min_conflict`` take a
+   correct model's split without harm: at 0.25 (a probe, the sensitivity rows) it fails 3 of
+   11 rows instead of 7.
 7. **One image folded alone** (:mod:`xdg_filter.scorers.relocalise`), which no split can show
    (a side needs two images, and one image's points are all shared): each image is
    re-localised against the finished model from its pairs' 2D-3D correspondences — every
@@ -160,6 +173,7 @@ class Split:
     pair_conflicts: dict  # edge index -> conflict of that pair under this split
     source: str = "camera graph"  # or "capture order" (step 2's sequence candidates)
     bound: float | None = None  # the conflict's lower bound over its pairs (``bound_z``)
+    depth: int = 0  # 0: a split of a whole model; 1: of one side of such a split; ...
 
 
 class ConflictScorer:
@@ -174,7 +188,8 @@ class ConflictScorer:
     ``transfer_error`` (4.0) and ``contradicted_share`` (0.5; step 8, and inside the sides of
     a taken split in every round: ``contradicted_inside``, True); ``pair_rule`` ("used";
     "conflict" is the measured alternative); ``max_view_angle`` (None; step 3's measured
-    alternative).
+    alternative); ``verify_splits`` (True) and ``max_retries`` (8; step 6's check of a
+    round's splits against the next mapping).
     ``num_threads`` is pycolmap's for the mappings: 1 (the default) gives the same scores on
     every run; pycolmap's multi-threaded mapper does not (-1: all cores).
     """
@@ -205,6 +220,8 @@ class ConflictScorer:
         sequence_breaks: int = 8,
         bound_z: float | None = 2.0,
         max_view_angle: float | None = None,
+        verify_splits: str | None = "top",
+        max_retries: int = 8,
     ):
         if not 0.0 < min_conflict < 1.0:
             raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
@@ -230,6 +247,10 @@ class ConflictScorer:
             raise ValueError(f"max_view_angle must be in (0, 180] (or None), got {max_view_angle}")
         if sequence_breaks < 0:
             raise ValueError(f"sequence_breaks must be >= 0, got {sequence_breaks}")
+        if verify_splits not in (None, "top", "all"):
+            raise ValueError(f"verify_splits must be 'top', 'all' or None, got {verify_splits!r}")
+        if max_retries < 0:
+            raise ValueError(f"max_retries must be >= 0, got {max_retries}")
         if num_threads == 0 or num_threads < -1:
             raise ValueError(f"num_threads must be -1 (all cores) or >= 1, got {num_threads}")
         self.relocalise_ratio = relocalise_ratio
@@ -257,6 +278,11 @@ class ConflictScorer:
         # see the module docstring, step 3).
         self.max_view_angle = max_view_angle
         self.num_threads = num_threads
+        # Step 6's check of a round's splits against the next round's model.
+        self.verify_splits = verify_splits
+        self.max_retries = max_retries
+        # The weakest split a later mapping refuted: no split as weak is taken again (step 6).
+        self._bar = 0.0
         self.note = (
             f"conflicting observations in one first reconstruction (Heinly et al. 2014): "
             f"splits whose conflict is >= {min_conflict:g}"
@@ -304,7 +330,14 @@ class ConflictScorer:
         """
         p = {pid: 1.0 for pid, _, _ in pairs}
         num_images = len({i for _, a, b in pairs for i in (a, b)})  # for the progress bar
-        details: dict = {"rounds": [], "mapping_seconds": 0.0, "mapping_threads": self.num_threads}
+        details: dict = {
+            "rounds": [],
+            "mapping_seconds": 0.0,
+            "mapping_threads": self.num_threads,
+            "refuted_splits": [],
+        }
+        self._bar = 0.0
+        previous = None  # the last round scored: its model, p before it, the splits it took
         with tempfile.TemporaryDirectory(prefix="xdg-conflict-") as scratch:
             copy = Path(scratch) / "database.db"
             from xdg_filter.colmap.mapping import copy_database
@@ -312,28 +345,45 @@ class ConflictScorer:
 
             copy_database(Path(database), copy)  # our sqlite connection is closed again here
             stamp = database_stamp(Path(database))
-            for index in range(self.max_rounds):
-                if index == 0 and first is not None:
+            mappings = retries = 0
+            while True:
+                if mappings == 0 and first is not None:
                     models, seconds = first
                 else:
                     try:
                         models, seconds = reconstruct(
-                            copy, images, Path(scratch) / f"s{index}", self, num_images
+                            copy, images, Path(scratch) / f"s{mappings}", self, num_images
                         )
                     except MappingError as err:
                         raise MappingError(
                             f"{database}: the conflict scorer's mapping of a private copy failed "
                             f"(nothing was edited): {err}"
                         ) from err
+                mappings += 1
                 details["mapping_seconds"] += seconds
                 views = [
                     m if isinstance(m, ModelView) else ModelView.from_reconstruction(m)
                     for m in models
                 ]
+                rolled_back = False
+                if previous is not None and previous["taken"] and retries < self.max_retries:
+                    wrong = self.refuted_splits(views, pairs, inliers, previous["taken"])
+                    if wrong:
+                        # Step 6's check: this mapping did not resolve what those splits
+                        # claimed. The round before is judged again on its own model, without
+                        # them (its state is restored: a fresh copy below).
+                        retries += 1
+                        details["refuted_splits"] += [record for _, record in wrong]
+                        self._bar = max(self._bar, min(measure for measure, _ in wrong))
+                        views, p = previous["views"], dict(previous["p"])
+                        details["rounds"].pop()
+                        rolled_back = True
+                before = dict(p)
                 alive = [pair for pair in pairs if p[pair[0]] >= KEEP_THRESHOLD]
                 aside = [pair for pair in pairs if p[pair[0]] < KEEP_THRESHOLD]
                 scores, found = self.score_models(views, alive, inliers, aside)
                 restored = found.pop("restored_pair_ids", [])
+                taken = found.pop("taken_groups", [])
                 newly = [pid for pid, v in scores.items() if v < KEEP_THRESHOLD]
                 for pid, v in scores.items():
                     p[pid] = min(p[pid], v)
@@ -342,9 +392,14 @@ class ConflictScorer:
                 details["rounds"].append(
                     {**found, "removed": len(newly), "restored": len(restored)}
                 )
+                checked = taken if self.verify_splits else []
+                previous = {"views": views, "p": before, "taken": checked}
                 if not newly and not restored:
+                    break  # (after a roll-back: ``views`` is the model of this very state)
+                if len(details["rounds"]) >= self.max_rounds:
                     break
-                if restored:  # a fresh copy: the set-aside pairs' geometries are gone in ours
+                if restored or rolled_back:
+                    # A fresh copy: the set-aside pairs' geometries are gone in ours.
                     copy_database(Path(database), copy)
                     # The same state as first copied, or the rounds would mix two.
                     check_database_unchanged(
@@ -370,6 +425,7 @@ class ConflictScorer:
                 if v < self.contradicted_share:
                     p[pid] = min(p[pid], v)
             details["contradicted"] = sum(v < below for v in shares.values())  # now removed
+        details["mappings"] = mappings
         last = details["rounds"][0]
         details["pairs_judged"] = last["pairs_judged"]
         details["pairs_not_judged_kept"] = last["pairs_not_judged_kept"]
@@ -385,6 +441,7 @@ class ConflictScorer:
         ``restored_pair_ids`` those of them that fit a misplaced image's better pose."""
         p = {pid: 1.0 for pid, _, _ in pairs}
         judged, splits_taken, relocated, inside_removed = set(), [], [], 0
+        taken_groups = []  # (measure, image ids of one side, of the other, conflict): step 6
         restored: set[int] = set()
         outside = 0
         for rec in models:
@@ -404,6 +461,10 @@ class ConflictScorer:
                 view, edges, weight, np.arange(view.num_images), 0, used, inlier_counts
             )
             for split in taken:
+                if self.verify_splits == "all" or (self.verify_splits and split.depth == 0):
+                    ids = split_ids(view, split.group, split.other)
+                    measure = split.conflict if split.bound is None else split.bound
+                    taken_groups.append((measure, *ids, split.conflict))
                 across, values = self.across_scores(view, edges, split, used)
                 for k, value in zip(across.tolist(), values.tolist(), strict=True):
                     p[int(pair_ids[k])] = min(p[int(pair_ids[k])], value)
@@ -472,8 +533,41 @@ class ConflictScorer:
             "contradicted_inside": inside_removed,
             "restored_pair_ids": sorted(restored),
             "observations_outside_frame": outside,
+            "taken_groups": taken_groups,
         }
         return p, details
+
+    def refuted_splits(self, views: list[ModelView], pairs, inliers, taken) -> list:
+        """Step 6's check of the splits ``taken`` by the round before (key, image ids of one
+        side, of the other, conflict) against this round's models: (key, record) of those
+        the mapping without their pairs did not resolve. A fold's groups, mapped again
+        without the pairs that fused them, no longer claim the same places: their conflict
+        (the same two groups of images, every candidate pair of them) falls, or no pair of
+        them sees the other's unique points at all. A split of a correctly placed model
+        comes back as contradictory as before or more (its pairs across gone, the two
+        groups triangulate the points they shared apart), or its groups come apart in
+        different models: refuted."""
+        wrong = []
+        for measure, ids_a, ids_b, conflict in taken:
+            best = None
+            for view in views:
+                row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
+                a = np.array([row[i] for i in ids_a if i in row], dtype=np.int64)
+                b = np.array([row[i] for i in ids_b if i in row], dtype=np.int64)
+                if len(a) >= 2 and len(b) >= 2 and (best is None or len(a) + len(b) > best[0]):
+                    best = (len(a) + len(b), view, a, b)
+            record = {"images": [len(ids_a), len(ids_b)], "conflict": round(conflict, 3)}
+            if best is None:  # apart: in different models, or not registered again
+                wrong.append((measure, {**record, "after": None}))
+                continue
+            _, view, a, b = best
+            inside = pairs_inside(view, pairs)
+            edges = np.array([(x[1], x[2]) for x in inside], dtype=np.int64).reshape(-1, 2)
+            self._cache = {}
+            after, per_pair, _ = self.split_conflict(view, edges, a, b)
+            if per_pair and after >= conflict:
+                wrong.append((measure, {**record, "after": round(after, 3)}))
+        return wrong
 
     def contradicted_within(self, view: ModelView, edges, matches: list, taken: list[Split]):
         """(edge index, p) of the pairs inside one side of every split in ``taken`` whose
@@ -572,9 +666,12 @@ class ConflictScorer:
                 continue  # a capture-order stretch that the camera graph found too
             seen.add(key)
             conflict, per_pair, bound = self.split_conflict(view, edges, rows[side], rows[~side])
-            if not per_pair or (conflict if bound is None else bound) < self.min_conflict:
-                continue
-            split = Split(rows[side], rows[~side], conflict, len(per_pair), per_pair, source, bound)
+            measure = conflict if bound is None else bound
+            if not per_pair or measure < self.min_conflict or measure <= self._bar:
+                continue  # (the bar: as weak as a split a later mapping refuted, step 6)
+            split = Split(
+                rows[side], rows[~side], conflict, len(per_pair), per_pair, source, bound, depth
+            )
             if self.keep_across:
                 # A fold leaves true pairs across its split that the folded model could not
                 # explain (they stay, and join the groups again in the next mapping); a cut
@@ -758,6 +855,11 @@ def weakest_near_best(conflicts: list[float], cuts: list[float], window: float) 
     return min(near, key=lambda k: (cuts[k], -conflicts[k], k))
 
 
+def split_ids(view: ModelView, group, other) -> tuple[list[int], list[int]]:
+    """A split's two sides as image ids, the same in every model."""
+    return view.image_ids[group].tolist(), view.image_ids[other].tolist()
+
+
 def pairs_inside(view: ModelView, pairs) -> list[tuple[int, int, int]]:
     """(pair_id, row1, row2) of the ``pairs`` [(pair_id, image_id1, image_id2)] whose two
     images are both in ``view``."""
@@ -774,12 +876,18 @@ def looked_at(details: dict, num_pairs: int) -> str:
     back = sum(r.get("restored", 0) for r in rounds)
     inside = sum(r.get("contradicted_inside", 0) for r in rounds)
     return (
-        f"{len(rounds)} mapping round(s) of a private copy ({details['mapping_seconds']:.0f} s), "
+        f"{details.get('mappings', len(rounds))} mapping(s) of a private copy "
+        f"({details['mapping_seconds']:.0f} s), "
         f"first: {rounds[0]['models']} model(s); judged {details['pairs_judged']} of {num_pairs} "
         f"pairs, kept {details['pairs_not_judged_kept']} it could not judge (an image not "
         f"registered, or the two in different models); {cut} split(s) cut"
         + (f", {by_order} of them along the capture order of the names" if by_order else "")
         + (f" ({inside} pair(s) inside their sides contradicted)" if inside else "")
+        + (
+            f"; {len(refuted)} split(s) refuted by the mapping after them and undone"
+            if (refuted := details.get("refuted_splits"))
+            else ""
+        )
         + (f", {moved} image(s) explained better elsewhere" if moved else "")
         + (f" ({back} set-aside pair(s) fit there and came back)" if back else "")
         + (
