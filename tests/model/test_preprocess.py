@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -82,6 +83,21 @@ def test_exif_orientation_is_applied(tmp_path):
 def test_grey_alpha_and_palette_images_become_rgb(tmp_path, mode):
     path = save(tmp_path / "image.png", 60, 40, mode=mode)
     assert read_rgb(path).shape == (40, 60, 3)
+
+
+def test_a_16_bit_grey_png_is_scaled_to_8_bits_as_colmap_reads_it_not_clipped(tmp_path):
+    """PIL's convert("RGB") (the reference's) clips a 16-bit grey PNG to white above 255;
+    read_rgb scales it to 8 bits as OpenCV (and COLMAP) read it."""
+    ramp = np.linspace(0, 65535, 40 * 60).reshape(40, 60).astype(np.uint16)
+    path = tmp_path / "grey16.png"
+    assert cv2.imwrite(str(path), ramp)
+    with Image.open(path) as image:
+        assert image.mode.startswith("I")  # PIL opens it as 16-bit grey
+    rgb = read_rgb(path)
+    assert rgb.shape == (40, 60, 3) and rgb.dtype == np.uint8
+    assert np.array_equal(rgb[:, :, 0], (ramp >> 8).astype(np.uint8))
+    assert np.array_equal(rgb, cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB))
+    assert 100 < rgb.mean() < 155  # a ramp, not white
 
 
 def test_a_missing_image_is_an_error_naming_it(tmp_path):

@@ -1,7 +1,10 @@
 """The reference's 'resize' preprocessing (xtcpete/xdg ``src/utils/dataset.py``), exactly.
 
 1. Read with PIL, apply the EXIF orientation, convert to RGB uint8 (OpenCV if PIL cannot read
-   the file; GIFs are refused, as in the reference).
+   the file; GIFs are refused, as in the reference). One departure: a 16-bit greyscale image
+   (a PNG or TIFF from a machine-vision camera) is scaled to 8 bits (value // 256, as COLMAP
+   and OpenCV read it) where PIL's ``convert("RGB")``, the reference's, clips every value
+   above 255 to white.
 2. Resize, aspect kept, so the long edge is R: ``(round(w * s), round(h * s))``, ``s = R / max``.
 3. Resize to exactly R x R: the aspect ratio is *not* kept (the model was trained on stretched
    images).
@@ -53,7 +56,10 @@ def read_rgb(path: str | Path) -> np.ndarray:
         with Image.open(path) as image:
             if image.format == "GIF":
                 raise ImageError(f"GIF images are not supported: {path}")
-            return np.array(ImageOps.exif_transpose(image).convert("RGB"))
+            upright = ImageOps.exif_transpose(image)
+            if upright.mode.startswith("I;16") or upright.mode == "I":
+                return sixteen_bit_grey_to_rgb(np.asarray(upright))
+            return np.array(upright.convert("RGB"))
     except ImageError:
         raise
     except Exception as pil_error:  # PIL cannot decode it: try OpenCV, as the reference does
@@ -61,6 +67,13 @@ def read_rgb(path: str | Path) -> np.ndarray:
         if bgr is None:
             raise ImageError(f"cannot read image {path}: {pil_error}") from None
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def sixteen_bit_grey_to_rgb(grey: np.ndarray) -> np.ndarray:
+    """(H, W) 16-bit values (PIL's "I;16" or "I" modes) -> (H, W, 3) uint8: value // 256, as
+    COLMAP and OpenCV read them (PIL's own conversion clips them at 255)."""
+    eight = (np.clip(grey.astype(np.int64), 0, 65535) >> 8).astype(np.uint8)
+    return np.repeat(eight[:, :, None], 3, axis=2)
 
 
 def pil_resize(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
