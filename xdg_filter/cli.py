@@ -27,7 +27,7 @@ from xdg_filter.cli_options import (
 )
 from xdg_filter.cli_report import report_command
 from xdg_filter.cli_train import train
-from xdg_filter.colmap.edit import RemoveMode, commit_mark, committed_here
+from xdg_filter.colmap.edit import RemoveMode, commit_mark, interrupted_after
 from xdg_filter.colmap.mapping import MAPPERS
 from xdg_filter.defaults import COMPILE_MIN_PAIRS, DEFAULT_LOCK_TIMEOUT, DEFAULT_THRESHOLD
 from xdg_filter.distributed import DistributedScorer, Worker
@@ -101,8 +101,12 @@ class FilterGroup(click.Group):
             # evaluate, train, report, weights) got click's "Aborted!" and exit 1. One that
             # lands after the filter's own handler (its summary printed) says what committed.
             database = ctx.meta.get(DATABASE_KEY)
-            last = None if database is None else committed_here(0, database)
-            fail(Interrupted("interrupted" if last is None else last.interrupted()))
+            message = "interrupted"
+            fail(
+                Interrupted(
+                    message if database is None else interrupted_after(0, database, message)
+                )
+            )
         finally:
             # The exit status is decided (the command returned, or failed with its code): a
             # Ctrl-C or SIGTERM from here to the end of the process must not change it.
@@ -355,14 +359,8 @@ def filter_command(database, **kw) -> None:
     except KeyboardInterrupt:
         # run() says what the edit did once it has begun; a bare Ctrl-C comes from before it,
         # or after a commit this process made (printing the summary, say): it says which.
-        last = committed_here(mark, database)
-        fail(
-            Interrupted(
-                last.interrupted()
-                if last is not None
-                else "interrupted before the edit: the database is unchanged"
-            )
-        )
+        unchanged = "interrupted before the edit: the database is unchanged"
+        fail(Interrupted(interrupted_after(mark, database, unchanged)))
 
 
 def scored_handler(options, kw, scorer_options, worker, *, quiet: bool, as_json: bool) -> None:

@@ -19,7 +19,7 @@ from xdg_filter.colmap.edit import (
     EditInterrupted,
     EditResult,
     commit_mark,
-    committed_here,
+    interrupted_after,
     interrupted_edit,
     undo_latest,
 )
@@ -173,11 +173,11 @@ def write_html_report(report: Report, images: Path | None, folder: Path) -> None
 def interrupted_message(options: FilterOptions, edit: EditResult | None, mark: int = 0) -> str:
     if edit is not None:
         return str(interrupted_edit(options.database, edit))
-    if (last := committed_here(mark, options.database)) is not None:  # not yet handed back
-        return last.interrupted()
     if options.dry_run:
-        return "interrupted: a dry run, nothing was changed"
-    return "interrupted before the edit: the database is unchanged"
+        otherwise = "interrupted: a dry run, nothing was changed"
+    else:
+        otherwise = "interrupted before the edit: the database is unchanged"
+    return interrupted_after(mark, options.database, otherwise)  # a commit not yet handed back
 
 
 # -- the read-only runs: sweep, shard, torchrun ranks ----------------------------------------

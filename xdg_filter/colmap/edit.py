@@ -104,6 +104,13 @@ def committed_here(since: int = 0, database: Path | None = None) -> Committed | 
     return None
 
 
+def interrupted_after(since: int, database: Path, otherwise: str) -> str:
+    """What a Ctrl-C leaves: the last change this process committed to ``database`` since
+    ``since`` (its kind, pairs and the undo command), else ``otherwise``."""
+    last = committed_here(since, database)
+    return otherwise if last is None else last.interrupted()
+
+
 def same_file(a: Path, b: Path) -> bool:
     """Whether two paths name one file (a hard link or a symlink too); by path once gone."""
     try:
@@ -419,6 +426,7 @@ __all__ = [
     "apply_edit",
     "commit_mark",
     "committed_here",
+    "interrupted_after",
     "lock_path",
     "neutralise_pairs",
     "undo_command",
