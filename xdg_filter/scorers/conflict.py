@@ -96,20 +96,27 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
 6. **Rounds**: the pairs below tau are set aside (DEGENERATE) in the private copy, which is
    mapped again, up to ``max_rounds`` times, until a round removes nothing and brings nothing
    back (step 7): a fold joined through several groups comes apart one layer per round
-   (duplicates seed 0 needed two). **Each mapping checks the splits the round before took**
-   (``verify_splits``, session 20): a fold's two groups, mapped again without the pairs that
-   fused them, no longer claim the same places, so their conflict (the same images, every
-   candidate pair of them, :meth:`ConflictScorer.refuted_splits`) falls — on the rows of the
-   sensitivity table from 0.66-0.90 to 0.11-0.57, or no pair of them sees the other's
-   unique points at all. A split of a correctly placed part comes back as contradictory as
-   before or more (its pairs across gone, the two groups triangulate the points they shared
-   apart: 0.39 to 0.96, 0.51 to 0.90), or the groups come apart into different models. Such
-   a split is *refuted*: the round before is judged again on its own model, every split as
-   weak as the weakest refuted one (its bound) passed over from then on, and mapped again
-   from a fresh copy (up to ``max_retries`` times in all; the last round's splits, which no
-   mapping follows, stay unchecked). It is what lets a lowered ``min_conflict`` take a
-   correct model's split without harm: at 0.25 (a probe, the sensitivity rows) it fails 3 of
-   11 rows instead of 7.
+   (duplicates seed 0 needed two). **Each mapping checks the splits of whole models that the
+   round before took** (``verify_splits``, session 20): a fold's two groups, mapped again
+   without the pairs that fused them, no longer claim the same places, so their conflict (the
+   same images, every candidate pair of them: :meth:`ConflictScorer.refuted_splits`) falls
+   -- on the sensitivity rows from 0.66-0.90 to 0.11-0.57 -- or no pair of them sees the
+   other's unique points at all. A split through a correctly placed model comes back as
+   contradictory as before or more (its pairs across gone, the two groups triangulate what
+   they shared apart: 0.47 to 0.93-0.96 on the correct second models of the textured box 0
+   and the turntable 0 with ``min_conflict`` 0.25), or its groups come apart in different
+   models. Such a split is *refuted*: the round before is judged
+   again on its own model, every split as weak as the refuted one (its bound) passed over
+   from then on, and mapped again from a fresh copy (up to ``max_retries`` times in all; the
+   last round's splits, which no mapping follows, stay unchecked). Measured on every scene of
+   the table: it refutes a split in 3 of 181 (duplicates 8, 32 and 36): 36 is repaired (its
+   second round's split, 0.79, came back at 0.98), 8 and 32 stay folded; nothing else
+   changes. Not the splits inside a side (``verify_splits="all"`` checks those too): the
+   round removes the pairs across them that the model used, and a correct next model then
+   triangulates the context the two groups share twice, so their conflict rises for a true
+   sub-split as well (duplicates 31: 0.68 to 0.91 in a correct model, 46: 0.72 to 0.78);
+   "all" repairs 36 but loses 31 and 46. With ``min_conflict`` lowered to 0.25 (a probe on
+   the sensitivity rows) 5 of 11 rows fail with the check ("all": 3), 7 without it.
 7. **One image folded alone** (:mod:`xdg_filter.scorers.relocalise`), which no split can show
    (a side needs two images, and one image's points are all shared): each image is
    re-localised against the finished model from its pairs' 2D-3D correspondences — every
