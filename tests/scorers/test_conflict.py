@@ -1095,6 +1095,7 @@ def test_a_refuted_split_is_undone_and_its_round_judged_again_from_a_fresh_copy(
     assert details["mappings"] == 3
     assert [r["removed"] for r in details["rounds"]] == [1, 0]  # the refuted round is gone
     assert details["refuted_splits"] == [{"images": [2, 2], "conflict": 0.4, "after": 0.9}]
+    assert scorer._bar == 0.0  # the run's bar does not outlive it (a later score_models call)
     assert all(p[pid] == 1.0 for pid in first_removed)
     assert all(p[pid] < 0.8 for pid in then_removed)
     assert hashlib.sha256(synthetic.database.read_bytes()).hexdigest() == digest

@@ -195,8 +195,8 @@ class ConflictScorer:
     ``transfer_error`` (4.0) and ``contradicted_share`` (0.5; step 8, and inside the sides of
     a taken split in every round: ``contradicted_inside``, True); ``pair_rule`` ("used";
     "conflict" is the measured alternative); ``max_view_angle`` (None; step 3's measured
-    alternative); ``verify_splits`` (True) and ``max_retries`` (8; step 6's check of a
-    round's splits against the next mapping).
+    alternative); ``verify_splits`` ("top": the whole models' splits; "all" or None) and
+    ``max_retries`` (8; step 6's check of a round's splits against the next mapping).
     ``num_threads`` is pycolmap's for the mappings: 1 (the default) gives the same scores on
     every run; pycolmap's multi-threaded mapper does not (-1: all cores).
     """
@@ -377,8 +377,9 @@ class ConflictScorer:
                     wrong = self.refuted_splits(views, pairs, inliers, previous["taken"])
                     if wrong:
                         # Step 6's check: this mapping did not resolve what those splits
-                        # claimed. The round before is judged again on its own model, without
-                        # them (its state is restored: a fresh copy below).
+                        # claimed. The round before is judged again on its own model, every
+                        # split as weak as the weakest of them passed over (its state is
+                        # restored: a fresh copy below).
                         retries += 1
                         details["refuted_splits"] += [record for _, record in wrong]
                         self._bar = max(self._bar, min(measure for measure, _ in wrong))
@@ -415,6 +416,7 @@ class ConflictScorer:
                     newly = [pid for pid, _, _ in pairs if p[pid] < KEEP_THRESHOLD]
                 set_aside(copy, newly)
                 pause_point("conflict-next-round")  # a test interrupts here: a copy edited
+        self._bar = 0.0  # this run's: a later score_models call starts without it
         if self.transfer_error is not None:
             # Step 8: the last mapping is the scorer's best view of the scene; a pair most of
             # whose inliers it contradicts goes (p = the share it explains). Not the pairs of
@@ -545,9 +547,10 @@ class ConflictScorer:
         return p, details
 
     def refuted_splits(self, views: list[ModelView], pairs, inliers, taken) -> list:
-        """Step 6's check of the splits ``taken`` by the round before (key, image ids of one
-        side, of the other, conflict) against this round's models: (key, record) of those
-        the mapping without their pairs did not resolve. A fold's groups, mapped again
+        """Step 6's check of the splits ``taken`` by the round before (measure -- the bound,
+        or the conflict where ``bound_z`` is None --, image ids of one side, of the other,
+        conflict) against this round's models: (measure, record) of those the mapping
+        without their pairs did not resolve. A fold's groups, mapped again
         without the pairs that fused them, no longer claim the same places: their conflict
         (the same two groups of images, every candidate pair of them) falls, or no pair of
         them sees the other's unique points at all. A split of a correctly placed model
