@@ -11,7 +11,9 @@ cameras along a walk facing a wall of 3D points, each camera observing the point
 view, every image paired with its next ``pairs / images`` images, inliers = the points a pair
 shares. No fold: every candidate split is evaluated and none is taken (the search is the cost;
 a taken split only adds a search on each side), then step 8 (each pair's inliers carried
-through the model: every pair agrees with it here, so none is contradicted). Each size runs in
+through the model: every pair agrees with it here, so none is contradicted), and apart from
+the score, step 6's check of a split against the next mapping (here the same view) for two
+splits: the walk's halves and its even and odd images (half of all pairs across). Each size runs in
 a fresh process, so its peak memory (ru_maxrss) is its own; a tenth-size run in the same call
 shows how it grows. The share spent in mapping is measured on real scenes in the README's
 scene table (``details`` of the scorer: ``mapping_seconds`` against ``seconds``).
@@ -122,6 +124,18 @@ def measure(num_images: int, num_pairs: int, search: str) -> dict:
     contradicted = scorer.contradicted([view], pairs, inliers)
     seconds = time.perf_counter() - start
     step8 = time.perf_counter() - step8
+    # Step 6's check of a round's splits against the next mapping (here the same view): the
+    # walk's two halves (few pairs across) and its even and odd images (half the pairs across,
+    # a worst case), each as a split the round before took.
+    ids = view.image_ids
+    halves = (0.5, ids[: num_images // 2].tolist(), ids[num_images // 2 :].tolist(), 0.5)
+    alternate = (0.5, ids[0::2].tolist(), ids[1::2].tolist(), 0.5)
+    check = time.perf_counter()
+    scorer.refuted_splits([view], pairs, inliers, [halves])
+    check_halves = time.perf_counter() - check
+    check = time.perf_counter()
+    scorer.refuted_splits([view], pairs, inliers, [alternate])
+    check_alternate = time.perf_counter() - check
     return {
         "search": search,
         "images": num_images,
@@ -130,6 +144,7 @@ def measure(num_images: int, num_pairs: int, search: str) -> dict:
         "build s": round(built, 1),
         "score s": round(seconds, 1),
         "of it step 8 s": round(step8, 1),
+        "step 6 check s (halves / alternate)": f"{check_halves:.1f} / {check_alternate:.1f}",
         "peak GiB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
         "splits taken": len(details["splits"]),
         "kept": sum(v == 1.0 for v in p.values()),
