@@ -182,6 +182,12 @@ class Split:
     bound: float | None = None  # the conflict's lower bound over its pairs (``bound_z``)
     depth: int = 0  # 0: a split of a whole model; 1: of one side of such a split; ...
 
+    @property
+    def measure(self) -> float:
+        """What ``min_conflict`` (and step 6's bar) is held against: the bound, or the
+        conflict where there is none (``bound_z`` None)."""
+        return self.conflict if self.bound is None else self.bound
+
 
 class ConflictScorer:
     """p(match) from conflicting observations between groups of a first reconstruction.
@@ -472,8 +478,7 @@ class ConflictScorer:
             for split in taken:
                 if self.verify_splits == "all" or (self.verify_splits and split.depth == 0):
                     ids = split_ids(view, split.group, split.other)
-                    measure = split.conflict if split.bound is None else split.bound
-                    taken_groups.append((measure, *ids, split.conflict))
+                    taken_groups.append((split.measure, *ids, split.conflict))
                 across, values = self.across_scores(view, edges, split, used)
                 for k, value in zip(across.tolist(), values.tolist(), strict=True):
                     p[int(pair_ids[k])] = min(p[int(pair_ids[k])], value)
@@ -557,24 +562,26 @@ class ConflictScorer:
         comes back as contradictory as before or more (its pairs across gone, the two
         groups triangulate the points they shared apart), or its groups come apart in
         different models: refuted."""
+        rows = [{int(i): k for k, i in enumerate(v.image_ids.tolist())} for v in views]
+        edges, caches = {}, {}  # per model, built once for all the splits checked in it
         wrong = []
         for measure, ids_a, ids_b, conflict in taken:
             best = None
-            for view in views:
-                row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
+            for n, row in enumerate(rows):
                 a = np.array([row[i] for i in ids_a if i in row], dtype=np.int64)
                 b = np.array([row[i] for i in ids_b if i in row], dtype=np.int64)
                 if len(a) >= 2 and len(b) >= 2 and (best is None or len(a) + len(b) > best[0]):
-                    best = (len(a) + len(b), view, a, b)
+                    best = (len(a) + len(b), n, a, b)
             record = {"images": [len(ids_a), len(ids_b)], "conflict": round(conflict, 3)}
             if best is None:  # apart: in different models, or not registered again
                 wrong.append((measure, {**record, "after": None}))
                 continue
-            _, view, a, b = best
-            inside = pairs_inside(view, pairs)
-            edges = np.array([(x[1], x[2]) for x in inside], dtype=np.int64).reshape(-1, 2)
-            self._cache = {}
-            after, per_pair, _ = self.split_conflict(view, edges, a, b)
+            _, n, a, b = best
+            if n not in edges:
+                inside = pairs_inside(views[n], pairs)
+                edges[n] = np.array([(x[1], x[2]) for x in inside], dtype=np.int64).reshape(-1, 2)
+            self._cache = caches.setdefault(n, {})  # split_conflict's, valid for one model
+            after, per_pair, _ = self.split_conflict(views[n], edges[n], a, b)
             if per_pair and after >= conflict:
                 wrong.append((measure, {**record, "after": round(after, 3)}))
         return wrong
@@ -676,12 +683,13 @@ class ConflictScorer:
                 continue  # a capture-order stretch that the camera graph found too
             seen.add(key)
             conflict, per_pair, bound = self.split_conflict(view, edges, rows[side], rows[~side])
-            measure = conflict if bound is None else bound
-            if not per_pair or measure < self.min_conflict or measure <= self._bar:
-                continue  # (the bar: as weak as a split a later mapping refuted, step 6)
+            if not per_pair:
+                continue
             split = Split(
                 rows[side], rows[~side], conflict, len(per_pair), per_pair, source, bound, depth
             )
+            if split.measure < self.min_conflict or split.measure <= self._bar:
+                continue  # (the bar: as weak as a split a later mapping refuted, step 6)
             if self.keep_across:
                 # A fold leaves true pairs across its split that the folded model could not
                 # explain (they stay, and join the groups again in the next mapping); a cut
