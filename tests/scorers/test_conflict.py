@@ -1102,6 +1102,36 @@ def test_a_refuted_split_is_undone_and_its_round_judged_again_from_a_fresh_copy(
     assert list(scratch.iterdir()) == []
 
 
+def test_a_write_to_the_users_database_before_a_roll_backs_fresh_copy_stops_the_rounds(
+    synthetic, scratch
+):
+    """A refuted split's round maps a fresh copy of the user's database (step 6): another
+    process's write since the first copy (here while the split is checked) stops the scorer
+    with DatabaseChanged before that copy is mapped; the user's rows unchanged, no temporary
+    folder left."""
+    from xdg_filter.errors import DatabaseChanged
+
+    class Meddling(_Refuted):
+        def refuted_splits(self, views, pairs, inliers, taken):
+            conn = sqlite3.connect(synthetic.database)
+            try:
+                conn.execute("CREATE TABLE another_tool (x INTEGER)")
+                conn.commit()
+            finally:
+                conn.close()
+            return super().refuted_splits(views, pairs, inliers, taken)
+
+    before = row_hashes(synthetic.database)
+    three = _three_true_pairs(synthetic)
+    pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in _inputs(synthetic.database).candidates]
+    scorer = Meddling(three[:2], three[2:], scratch)
+    with pytest.raises(DatabaseChanged, match="another process wrote to the database"):
+        scorer.score_rounds(synthetic.database, None, pairs, _all_inliers(synthetic.database))
+    assert len(scorer.checked) == 1 and len(scorer.seen) == 2  # re-judged, not mapped again
+    assert row_hashes(synthetic.database) == before
+    assert list(scratch.iterdir()) == []
+
+
 def test_without_verify_splits_no_split_is_checked_and_none_undone(synthetic, scratch):
     """``verify_splits=False``: the same scorer keeps round 1's split; two mappings."""
     three = _three_true_pairs(synthetic)
