@@ -1016,6 +1016,16 @@ def test_a_restored_pair_is_mapped_again_from_a_fresh_copy_and_the_others_stay_a
     assert list(scratch.iterdir()) == []
 
 
+def _another_tool_writes(database) -> None:
+    """Another process writes to the user's database: a table of its own."""
+    conn = sqlite3.connect(database)
+    try:
+        conn.execute("CREATE TABLE another_tool (x INTEGER)")
+        conn.commit()
+    finally:
+        conn.close()
+
+
 class _Refuted(ConflictScorer):
     """The conflict scorer whose first round takes a split (bound 0.3) that removes
     ``first_removed``; the mapping after it refutes it (step 6's check, here by fiat: the real
@@ -1113,12 +1123,7 @@ def test_a_write_to_the_users_database_before_a_roll_backs_fresh_copy_stops_the_
 
     class Meddling(_Refuted):
         def refuted_splits(self, views, pairs, inliers, taken):
-            conn = sqlite3.connect(synthetic.database)
-            try:
-                conn.execute("CREATE TABLE another_tool (x INTEGER)")
-                conn.commit()
-            finally:
-                conn.close()
+            _another_tool_writes(synthetic.database)
             return super().refuted_splits(views, pairs, inliers, taken)
 
     before = row_hashes(synthetic.database)
@@ -1154,12 +1159,7 @@ def test_a_write_to_the_users_database_before_the_fresh_copy_stops_the_rounds(sy
     from xdg_filter.errors import DatabaseChanged
 
     def another_tool():
-        conn = sqlite3.connect(synthetic.database)
-        try:
-            conn.execute("CREATE TABLE another_tool (x INTEGER)")
-            conn.commit()
-        finally:
-            conn.close()
+        _another_tool_writes(synthetic.database)
 
     before = row_hashes(synthetic.database)
     removed = _three_true_pairs(synthetic)
