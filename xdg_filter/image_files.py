@@ -16,6 +16,23 @@ import cv2
 import numpy as np
 
 
+def not_a_file(path: str | Path) -> str | None:
+    """Why ``path`` cannot be read as an image file, in a few words ("not found", "is a
+    folder", "is not a regular file (a pipe, device or socket)"), or None when it is one (a
+    link to one too). A pipe would block the reader; a folder said "not found" before."""
+    path = Path(path)
+    try:
+        if path.is_file():
+            return None
+        if path.is_dir():
+            return "is a folder"
+        if path.exists():
+            return "is not a regular file (a pipe, device or socket)"
+    except OSError:  # a name too long for the file system, a loop of links
+        pass
+    return "not found"
+
+
 def read_image(path: str | Path, flags: int = cv2.IMREAD_COLOR) -> np.ndarray | None:
     """As ``cv2.imread(path, flags)``: the decoded image, or None when the file cannot be read
     (a file larger than the memory too) or decoded."""

@@ -172,6 +172,21 @@ def test_an_image_that_cannot_be_read_gets_a_placeholder_not_a_lost_report(tmp_p
     assert thumb.file is None and "cannot be read" in thumb.problem
 
 
+def test_a_folder_or_a_pipe_under_an_image_name_gets_a_placeholder_saying_what_it_is(tmp_path):
+    """It said "not found" for something that is there; a pipe is never opened (it blocks)."""
+    import os
+
+    from xdg_filter.html_report.pictures import Thumbnails
+
+    images = tmp_path / "images"
+    (images / "a.png").mkdir(parents=True)
+    os.mkfifo(images / "b.png")
+    thumbs = Thumbnails(images, tmp_path / "report" / "thumbs")
+    assert thumbs["a.png"].file is None and thumbs["a.png"].problem.endswith("is a folder")
+    assert thumbs["b.png"].file is None and "not a regular file" in thumbs["b.png"].problem
+    assert "not found" in thumbs["c.png"].problem
+
+
 def test_an_image_file_larger_than_the_memory_is_unreadable_not_a_crash(tmp_path):
     """Session 19's audit: a 30 GB (sparse) file under an image's name: numpy's MemoryError
     escaped read_image (exit 1 for the XDG scorer and the report). A child whose address

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import cv2
 import numpy as np
 import pytest
@@ -103,6 +105,25 @@ def test_a_16_bit_grey_png_is_scaled_to_8_bits_as_colmap_reads_it_not_clipped(tm
 def test_a_missing_image_is_an_error_naming_it(tmp_path):
     with pytest.raises(ImageError, match="not found: .*absent.jpg"):
         load_image(tmp_path / "absent.jpg")
+
+
+@pytest.mark.parametrize(
+    "kind, message",
+    [("folder", "image is a folder"), ("fifo", "image is not a regular file \\(a pipe")],
+)
+def test_a_folder_or_a_pipe_named_as_an_image_says_what_it_is(tmp_path, kind, message):
+    """Not "image not found" for something that is there; and a pipe is never opened (a
+    reader would block until a writer came)."""
+    from xdg_filter.engine.score_store import file_fingerprint
+
+    path = tmp_path / "IMG_0001.jpg"
+    if kind == "folder":
+        path.mkdir()
+    else:
+        os.mkfifo(path)
+    for read in (load_image, file_fingerprint):
+        with pytest.raises(ImageError, match=f"{message}.*: .*IMG_0001.jpg"):
+            read(path)
 
 
 def test_an_unreadable_image_is_an_error_naming_it(tmp_path):

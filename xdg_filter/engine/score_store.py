@@ -21,6 +21,7 @@ from torch import nn
 from xdg_filter.defaults import score_store_path
 from xdg_filter.errors import ImageError
 from xdg_filter.faults import fault_point
+from xdg_filter.image_files import not_a_file
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS scores (
@@ -45,8 +46,8 @@ store_path_for = score_store_path
 def file_fingerprint(path: str | Path) -> str:
     """BLAKE2b-128 of the file's bytes (hashing reads at ~1 GB/s, far faster than decoding)."""
     path = Path(path)
-    if not path.is_file():
-        raise ImageError(f"image not found: {path}")
+    if (why := not_a_file(path)) is not None:
+        raise ImageError(f"image {why}: {path}")
     digest = hashlib.blake2b(digest_size=16)
     with path.open("rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from PIL import Image
 
-from xdg_filter.image_files import read_image, write_image
+from xdg_filter.image_files import not_a_file, read_image, write_image
 
 THUMB_EDGE = 640  # longest edge of a thumbnail, pixels
 PAIR_HEIGHT = 340  # height of each half of a pair picture
@@ -75,8 +75,8 @@ class Thumbnails:
         if self.images is None:
             return Thumbnail(None, "no --images folder given")
         path = self.images / name
-        if not path.is_file():
-            return Thumbnail(None, f"{path} not found")
+        if (why := not_a_file(path)) is not None:
+            return Thumbnail(None, f"{path} {why}")
         try:
             target = self.folder / f"{file_fingerprint(path)}.jpg"
         except OSError as err:  # unreadable (permissions, an I/O error): an input's problem

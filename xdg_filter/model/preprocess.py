@@ -27,7 +27,7 @@ from PIL import Image, ImageOps
 
 from xdg_filter.defaults import DEFAULT_RESOLUTION
 from xdg_filter.errors import ImageError
-from xdg_filter.image_files import read_image
+from xdg_filter.image_files import not_a_file, read_image
 
 PATCH_SIZE = 14
 
@@ -50,8 +50,8 @@ def check_resolution(resolution: int) -> int:
 def read_rgb(path: str | Path) -> np.ndarray:
     """The image at ``path`` as (H, W, 3) uint8 RGB, EXIF orientation applied."""
     path = Path(path)
-    if not path.is_file():
-        raise ImageError(f"image not found: {path}")
+    if (why := not_a_file(path)) is not None:
+        raise ImageError(f"image {why}: {path}")
     try:
         with Image.open(path) as image:
             if image.format == "GIF":
