@@ -62,8 +62,9 @@ THRESHOLD = 0.8
 # factor: its excess over 1 is what is varied). max_splits (64) is left out: it caps the search
 # on large models and tries every cut of these 32-40 image scenes at 32 or 96 alike.
 SENSITIVITY = {
-    # min_conflict is a share (at most 1): -/+50 % of it (its margin below 1 is 0.5 too).
-    "min_conflict": (0.5, 0.25, 0.75),
+    # min_conflict is a share (at most 1): -/+50 % of it; and 0.7, +50 % of its margin below 1.
+    "min_conflict": (0.4, 0.2, 0.6, 0.7),
+    "level_z": (12.0, 6.0, 18.0),
     "bound_z": (2.0, 1.0, 3.0),
     "cell": (0.05, 0.025, 0.075),
     "min_projected": (20, 10, 30),

@@ -413,6 +413,7 @@ def test_the_turntable_folded_unfiltered_maps_correctly_in_one_model_after_the_s
     assert split["pairs_across"] >= 20
     assert scorer.min_conflict <= split["bound"] <= split["conflict"] < split["bound"] + 0.05
     assert type(split["bound"]) is float  # the JSON report's number, not numpy's
+    assert split["standing"] >= 3 * scorer.level_z  # far above the model's other cuts
     # The rounds remove the pairs the fold used; step 8 those the repaired model contradicts
     # (measured on seed 0: 114-115 of 115 removed in all; > 80 % before step 8).
     assert len(set(removed) & doppelgangers) >= 0.95 * len(doppelgangers)
@@ -588,8 +589,8 @@ def test_no_split_of_a_correct_model_is_taken_when_it_would_keep_no_pair_across(
     taken; without the rule they are, each removing every pair across."""
     pairs, inliers, view, edges, matches = _true_pairs_on(turntable, turntable_known)
     rows = np.arange(view.num_images)
-    # The rule alone: the conflict itself against min_conflict, not its bound.
-    loose = ConflictScorer(min_conflict=0.25, keep_across=False, bound_z=None)
+    # The rule alone: the conflict itself against min_conflict, not its bound or standing.
+    loose = ConflictScorer(min_conflict=0.25, keep_across=False, bound_z=None, level_z=None)
     loose._cache = {}
     used, weight = loose.pair_usage(view, edges, matches)
     cut = loose.find_splits(view, edges, weight, rows, 0, used)
@@ -597,11 +598,67 @@ def test_no_split_of_a_correct_model_is_taken_when_it_would_keep_no_pair_across(
     for split in cut:
         _, values = loose.across_scores(view, edges, split, used)
         assert np.all(values < 0.8)  # each removes every pair across it
-    guarded = ConflictScorer(min_conflict=0.25, bound_z=None)
+    guarded = ConflictScorer(min_conflict=0.25, bound_z=None, level_z=None)
     guarded._cache = {}
     assert guarded.find_splits(view, edges, weight, rows, 0, used) == []
     p, details = guarded.score_models([view], pairs, inliers)
     assert details["splits"] == []
+
+
+@pytest.mark.slow
+def test_a_split_of_a_correct_model_that_reaches_min_conflict_stands_too_little_above_its_level(
+    turntable, turntable_known, turntable_fold
+):
+    """Step 3's ``level_z`` on the turntable's correct model, every candidate pair with it (the
+    doppelganger pairs too, which it does not use: each split keeps pairs across it, so
+    ``keep_across`` takes none away). With ``min_conflict`` halved, the bound alone takes a
+    split of it; none of them stands ``level_z`` standard errors above the search's level
+    (the median conflict of its candidates). The fold's split of the first model stands
+    several times as far above its own."""
+    inputs = _inputs(turntable.database_path)
+    pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
+    inliers = _all_inliers(turntable.database_path)
+    correct = [ModelView.from_reconstruction(turntable_known)]
+    low = ConflictScorer().min_conflict / 2
+    _, bound_only = ConflictScorer(min_conflict=low, level_z=None).score_models(
+        correct, pairs, inliers
+    )
+    assert bound_only["splits"], "half of min_conflict takes a split of the correct model"
+    _, both = ConflictScorer(min_conflict=low).score_models(correct, pairs, inliers)
+    assert both["splits"] == []
+    models, _, taken = turntable_fold
+    scorer = ConflictScorer()
+    scorer._cache = {}
+    (fold,) = taken
+    view = ModelView.from_reconstruction(models[0])
+    inside = pairs_inside(view, pairs)
+    edges = np.array([(x[1], x[2]) for x in inside])
+    used, weight = scorer.pair_usage(view, edges, [inliers.get(x[0]) for x in inside])
+    (split, *_) = scorer.find_splits(view, edges, weight, np.arange(view.num_images), 0, used)
+    assert split.standing > 3 * scorer.level_z
+    assert split.measure == fold[0]
+
+
+def test_the_standard_error_of_a_split_is_read_over_its_pairs():
+    """The spread that the bound (``bound_z``) and the standing (``level_z``) read: none for one
+    pair; nothing for pairs that agree; the bound is the conflict less ``bound_z`` of it."""
+    error = ConflictScorer.standard_error
+    assert error(0.5, np.array([50.0]), np.array([100.0])) is None
+    assert error(0.5, np.array([10.0, 50.0]), np.array([20.0, 100.0])) == 0.0
+    landed, unique = np.array([10.0, 30.0, 80.0]), np.array([100.0, 100.0, 100.0])
+    conflict = 0.4
+    assert error(conflict, landed, unique) == pytest.approx(
+        np.sqrt(3 / 2 * np.sum((landed - conflict * unique) ** 2)) / 300.0
+    )
+    assert ConflictScorer(bound_z=1.5).lower_bound(conflict, landed, unique) == pytest.approx(
+        conflict - 1.5 * error(conflict, landed, unique)
+    )
+
+
+@pytest.mark.parametrize("level_z", [0.0, -1.0])
+def test_a_level_z_of_zero_or_less_is_refused(level_z):
+    with pytest.raises(ValueError, match="level_z must be > 0"):
+        ConflictScorer(level_z=level_z)
 
 
 @pytest.mark.slow
@@ -719,13 +776,13 @@ def test_only_the_splits_of_whole_models_are_checked_unless_every_split_is_asked
 ):
     """``verify_splits``: "top" (the default) records for step 6's check the splits of whole
     models only, "all" every split taken, sub-splits of a side too, None none. On the
-    turntable's first model with ``min_conflict`` lowered to 0.25 the search also takes
-    sub-splits inside the fold's sides."""
+    turntable's first model with the bound alone lowered to 0.25 (``level_z`` off) the search
+    also takes sub-splits inside the fold's sides."""
     models, pairs, _ = turntable_fold
     inliers = _all_inliers(turntable.database_path)
     recorded = {}
     for mode in ("top", "all", None):
-        scorer = ConflictScorer(min_conflict=0.25, verify_splits=mode)
+        scorer = ConflictScorer(min_conflict=0.25, level_z=None, verify_splits=mode)
         _, details = scorer.score_models(models, pairs, inliers)
         recorded[mode] = details["taken_groups"]
         assert len(details["splits"]) >= 2  # the fold's split and at least one inside a side

@@ -58,8 +58,25 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    ``min_conflict`` holds from 0.35 to 0.6 on every sensitivity row (off: 0.45 to 0.6) -- but
    4 of the 31 duplicated scenes repaired stay folded (12, 13, 20, 46; 36 is repaired): their
    later folds show only through pairs that the folded model places 60-140 degrees apart.
-4. **Recursion**: a split is taken when the largest bound reaches ``min_conflict`` (0.5); each
-   side is then searched again on its own, up to ``max_depth`` levels. Which split: the
+   **Its standing** (session 21, ``level_z``): how many of those standard errors the conflict
+   stands above the *level* of the search that found it, the median conflict of all its
+   candidates (what the splits of this model, or of this side, give anyway). The bound says
+   the conflict is large over pairs that agree; the standing, that it stands out of what the
+   model's other cuts give. The two fail on different splits (a probe logging every candidate
+   of every search of the default's rounds on the table's 181 scenes, session 21): the split
+   the first round takes stands 25-670 errors above its level (173 first models), the splits
+   of correct models whose bound reaches half of ``min_conflict`` at most 7.2 (one, 10.2, which
+   step 6 refutes), while a cut inside one layer of a fold (the plain-table box 0: bound 0.34)
+   stands up to 10.6 over many pairs agreeing on a modest conflict -- the bound keeps those.
+4. **Recursion**: a split is taken when its bound reaches ``min_conflict`` (0.4) *and* it
+   stands ``level_z`` (12) errors above its level; each side is then searched again on its
+   own, up to ``max_depth`` levels. With the bound alone (``level_z=None``, sessions 17-20, at
+   0.5) the correct models' splits (bounds up to 0.42) and the folds' (the plain-table box's
+   from 0.59) leave a window of 0.42-0.59: ``min_conflict`` held from 0.4 to 0.6 and no wider.
+   With both, either can move by half without a sensitivity row changing (README). The price:
+   the second layer of some duplicated scenes is judged, inside one side, by ten to twenty
+   pairs that stand only 5-8 errors above that side's level (duplicates 12, 20, 31, 46 stay
+   folded; 54 is repaired). Which split: the
    conflict says *that* two groups contradict each other, less well *where* their boundary
    runs: the images at a fold's seam see little that is unique (an end view filled by the
    duplicated face), so moving them across barely changes it (a duplicates scene: 0.795-0.816
@@ -115,8 +132,8 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    round removes the pairs across them that the model used, and a correct next model then
    triangulates the context the two groups share twice, so their conflict rises for a true
    sub-split as well (duplicates 31: 0.68 to 0.91 in a correct model, 46: 0.72 to 0.78);
-   "all" repairs 36 but loses 31 and 46. With ``min_conflict`` lowered to 0.25 (a probe on
-   the sensitivity rows) 5 of 11 rows fail with the check ("all": 3), 7 without it.
+   "all" repairs 36 but loses 31 and 46. With the bound alone at 0.25 (session 20, a probe on
+   the sensitivity rows) 5 of 11 rows failed with the check ("all": 3), 7 without it.
 7. **One image folded alone** (:mod:`xdg_filter.scorers.relocalise`), which no split can show
    (a side needs two images, and one image's points are all shared): each image is
    re-localised against the finished model from its pairs' 2D-3D correspondences — every
@@ -169,6 +186,8 @@ from xdg_filter.scorers.splits import (
 )
 
 KEEP_THRESHOLD = 0.8  # the pipeline's default tau: a round sets aside what it would remove
+LEVEL_Z = 12.0  # step 3: standard errors a split's conflict must stand above its search's level
+MIN_ERROR = 1e-3  # a standard error below this (pairs that all agree) counts as this
 
 
 @dataclass(frozen=True)
@@ -181,6 +200,9 @@ class Split:
     source: str = "camera graph"  # or "capture order" (step 2's sequence candidates)
     bound: float | None = None  # the conflict's lower bound over its pairs (``bound_z``)
     depth: int = 0  # 0: a split of a whole model; 1: of one side of such a split; ...
+    # How many standard errors (over its pairs) the conflict stands above the level of the
+    # search that found it (the median conflict of all its candidates; ``level_z``).
+    standing: float | None = None
 
     @property
     def measure(self) -> float:
@@ -192,8 +214,9 @@ class Split:
 class ConflictScorer:
     """p(match) from conflicting observations between groups of a first reconstruction.
 
-    Settings (see the module docstring): ``min_conflict`` (0.5; on the conflict's bound,
-    ``bound_z`` 2 standard errors below it; None: on the conflict itself), ``cell`` (0.05),
+    Settings (see the module docstring): ``min_conflict`` (0.4; on the conflict's bound,
+    ``bound_z`` 2 standard errors below it; None: on the conflict itself) and ``level_z``
+    (12: standard errors above the search's level; None: the bound alone), ``cell`` (0.05),
     ``min_projected`` (20), ``max_splits`` (64), ``pair_cuts`` (8), ``sequence_breaks`` (8;
     step 2's capture-order candidates, 0 turns them off), ``max_depth`` (4),
     ``conflict_window`` (0.06) and ``keep_across`` (True; step 4),
@@ -213,7 +236,7 @@ class ConflictScorer:
     def __init__(
         self,
         *,
-        min_conflict: float = 0.5,
+        min_conflict: float = 0.4,
         cell: float = 0.05,
         min_projected: int = 20,
         max_splits: int = 64,
@@ -235,6 +258,7 @@ class ConflictScorer:
         max_view_angle: float | None = None,
         verify_splits: str | None = "top",
         max_retries: int = 8,
+        level_z: float | None = LEVEL_Z,
     ):
         if not 0.0 < min_conflict < 1.0:
             raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
@@ -262,6 +286,8 @@ class ConflictScorer:
             raise ValueError(f"sequence_breaks must be >= 0, got {sequence_breaks}")
         if verify_splits not in (None, "top", "all"):
             raise ValueError(f"verify_splits must be 'top', 'all' or None, got {verify_splits!r}")
+        if level_z is not None and level_z <= 0:
+            raise ValueError(f"level_z must be > 0 (or None), got {level_z}")
         if max_retries < 0:
             raise ValueError(f"max_retries must be >= 0, got {max_retries}")
         if num_threads == 0 or num_threads < -1:
@@ -272,6 +298,7 @@ class ConflictScorer:
         self.keep_across = keep_across
         self.sequence_breaks = sequence_breaks
         self.bound_z = bound_z
+        self.level_z = level_z
         self.contradicted_share = contradicted_share
         self.pair_rule = pair_rule
         self.split_measure = split_measure
@@ -300,6 +327,11 @@ class ConflictScorer:
             f"conflicting observations in one first reconstruction (Heinly et al. 2014): "
             f"splits whose conflict is >= {min_conflict:g}"
             + ("" if bound_z is None else f" at {bound_z:g} standard errors below it")
+            + (
+                ""
+                if level_z is None
+                else f" and stands {level_z:g} standard errors above the model's other cuts"
+            )
             + " are cut; pairs it cannot judge kept"
         )
         self.details: dict = {}
@@ -488,6 +520,9 @@ class ConflictScorer:
                         "source": split.source,
                         "conflict": round(split.conflict, 3),
                         **({} if split.bound is None else {"bound": round(split.bound, 3)}),
+                        **(
+                            {} if split.standing is None else {"standing": round(split.standing, 1)}
+                        ),
                         "pairs_across": len(across),
                         "kept_across": int(np.sum(values >= KEEP_THRESHOLD)),
                     }
@@ -581,7 +616,7 @@ class ConflictScorer:
                 inside = pairs_inside(views[n], pairs)
                 edges[n] = np.array([(x[1], x[2]) for x in inside], dtype=np.int64).reshape(-1, 2)
             self._cache = caches.setdefault(n, {})  # split_conflict's, valid for one model
-            after, per_pair, _ = self.split_conflict(views[n], edges[n], a, b)
+            after, per_pair, _, _ = self.split_conflict(views[n], edges[n], a, b)
             if per_pair and after >= conflict:
                 wrong.append((measure, {**record, "after": round(after, 3)}))
         return wrong
@@ -674,7 +709,7 @@ class ConflictScorer:
             sides.append(side)
             sources.append("capture order")
         seen: set[bytes] = set()
-        found: list[tuple[Split, np.ndarray]] = []
+        judged = []
         for side, source in zip(sides, sources, strict=True):
             if side.sum() < 2 or (~side).sum() < 2:
                 continue
@@ -682,14 +717,36 @@ class ConflictScorer:
             if key in seen:
                 continue  # a capture-order stretch that the camera graph found too
             seen.add(key)
-            conflict, per_pair, bound = self.split_conflict(view, edges, rows[side], rows[~side])
-            if not per_pair:
-                continue
+            conflict, per_pair, bound, error = self.split_conflict(
+                view, edges, rows[side], rows[~side]
+            )
+            if per_pair:
+                judged.append((side, source, conflict, per_pair, bound, error))
+        # The search's own level: what its candidates' conflicts are typically, here. A fold's
+        # split stands far above it over pairs that agree; a cut through a correct model, or
+        # through one layer of a fold, reaches a fold's share over few pairs that disagree, or
+        # stands little above the rest (step 3, ``level_z``).
+        level = float(np.median([c[2] for c in judged])) if judged else 0.0
+        found: list[tuple[Split, np.ndarray]] = []
+        for side, source, conflict, per_pair, bound, error in judged:
+            standing = None
+            if error is not None:
+                standing = (conflict - level) / max(error, MIN_ERROR)
             split = Split(
-                rows[side], rows[~side], conflict, len(per_pair), per_pair, source, bound, depth
+                rows[side],
+                rows[~side],
+                conflict,
+                len(per_pair),
+                per_pair,
+                source,
+                bound,
+                depth,
+                standing,
             )
             if split.measure < self.min_conflict or split.measure <= self._bar:
                 continue  # (the bar: as weak as a split a later mapping refuted, step 6)
+            if self.level_z is not None and (standing is None or standing < self.level_z):
+                continue  # one pair alone, or not far enough above this search's level
             if self.keep_across:
                 # A fold leaves true pairs across its split that the folded model could not
                 # explain (they stay, and join the groups again in the next mapping); a cut
@@ -725,8 +782,9 @@ class ConflictScorer:
         return sequence_sides(order, breaks, closes_loop(order, local_edges, used))
 
     def split_conflict(self, view: ModelView, edges, group, other) -> tuple:
-        """Conflict over the candidate pairs across (group, other), each pair's, and the lower
-        bound of the first (None when ``bound_z`` is None).
+        """Conflict over the candidate pairs across (group, other), each pair's, the lower
+        bound of the first (None when ``bound_z`` is None) and its standard error over the
+        pairs (None for one pair, or ``split_measure="mean"``).
 
         A pair's conflict is the mean over its two directions that have at least
         ``min_projected`` visible unique points (:meth:`direction_entries`); in one direction,
@@ -749,7 +807,7 @@ class ConflictScorer:
         )
         across = np.flatnonzero(side[edges[:, 0]] * side[edges[:, 1]] == 2)
         if len(across) == 0:
-            return 0.0, {}, None
+            return 0.0, {}, None, None
         entries = [self.direction_entries(view, *edges[k]) for k in across.tolist()]
         entries += [self.direction_entries(view, *edges[k][::-1]) for k in across.tolist()]
         lengths = np.array([len(e[0]) for e in entries])
@@ -770,16 +828,17 @@ class ConflictScorer:
             if judged_pair[n]
         }
         if not values:
-            return 0.0, values, None
+            return 0.0, values, None, None
         if self.split_measure == "mean":
-            return float(np.mean(list(values.values()))), values, None
+            return float(np.mean(list(values.values()))), values, None, None
         # Pooled over the judged directions: a direction weighs by its visible unique points,
         # so the few-point pairs at the seam of a fold (where the two groups barely overlap
         # in the model) cannot pull down the verdict that the well-overlapping pairs give.
         pair_landed = np.where(judged, landed, 0.0).reshape(2, -1).sum(0)[judged_pair]
         pair_unique = np.where(judged, num_unique, 0.0).reshape(2, -1).sum(0)[judged_pair]
         conflict = float(pair_landed.sum() / pair_unique.sum())
-        return conflict, values, self.lower_bound(conflict, pair_landed, pair_unique)
+        error = self.standard_error(conflict, pair_landed, pair_unique)
+        return conflict, values, self.lower_bound(conflict, pair_landed, pair_unique), error
 
     def lower_bound(self, conflict: float, landed: np.ndarray, unique: np.ndarray):
         """``conflict`` minus ``bound_z`` standard errors, the pairs as the sampled units (the
@@ -792,11 +851,20 @@ class ConflictScorer:
         """
         if self.bound_z is None:
             return None
+        error = self.standard_error(conflict, landed, unique)
+        if error is None:
+            return 0.0
+        return max(0.0, conflict - self.bound_z * error)
+
+    @staticmethod
+    def standard_error(conflict: float, landed: np.ndarray, unique: np.ndarray) -> float | None:
+        """The pooled conflict's standard error over its ``n`` pairs (the ratio estimator's:
+        see :meth:`lower_bound`); None for one pair (no spread to read)."""
         n = len(landed)
         if n < 2:
-            return 0.0
+            return None
         spread = n / (n - 1) * float(np.sum((landed - conflict * unique) ** 2))
-        return max(0.0, conflict - self.bound_z * float(np.sqrt(spread)) / float(unique.sum()))
+        return float(np.sqrt(spread)) / float(unique.sum())
 
     def _grids(self, view: ModelView) -> tuple[np.ndarray, int, np.ndarray]:
         """Every observation's cell in its own image (global cell ids), the number of cells
