@@ -128,10 +128,12 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    last round's splits, which no mapping follows, stay unchecked). Measured on every scene of
    the table: it refutes a split in 3 of 181 (duplicates 8, 32 and 36): 36 is repaired (its
    second round's split, 0.79, came back at 0.98), 8 and 32 stay folded; nothing else
-   changes. Not the splits inside a side (``verify_splits="all"`` checks those too): the
-   round removes the pairs across them that the model used, and a correct next model then
-   triangulates the context the two groups share twice, so their conflict rises for a true
-   sub-split as well (duplicates 31: 0.68 to 0.91 in a correct model, 46: 0.72 to 0.78);
+   changes (session 21, with ``level_z``: in 8, 31 and 32; 36 is repaired without a retry,
+   the split refuted before stood 10.2 errors above its level). Not the splits inside a side
+   (``verify_splits="all"`` checks those too): the round removes the pairs across them that
+   the model used, and a correct next model then triangulates the context the two groups
+   share twice, so their conflict rises for a true sub-split as well (duplicates 31: 0.68 to
+   0.91 in a correct model, 46: 0.72 to 0.78);
    "all" repairs 36 but loses 31 and 46. With the bound alone at 0.25 (session 20, a probe on
    the sensitivity rows) 5 of 11 rows failed with the check ("all": 3), 7 without it.
 7. **One image folded alone** (:mod:`xdg_filter.scorers.relocalise`), which no split can show
