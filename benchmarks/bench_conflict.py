@@ -107,6 +107,8 @@ SEARCHES = {
     "without capture order": {"sequence_breaks": 0},
     # Session 16's test of a candidate, its conflict against 0.6, without step 3's bound.
     "without the bound": {"bound_z": None, "min_conflict": 0.6},
+    # Session 20's test (the bound alone at 0.5), without session 21's standing (level_z).
+    "without the standing": {"level_z": None, "min_conflict": 0.5},
 }
 
 
