@@ -133,9 +133,9 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    (``verify_splits="all"`` checks those too): the round removes the pairs across them that
    the model used, and a correct next model then triangulates the context the two groups
    share twice, so their conflict rises for a true sub-split as well (duplicates 31: 0.68 to
-   0.91 in a correct model, 46: 0.72 to 0.78);
-   "all" repairs 36 but loses 31 and 46. With the bound alone at 0.25 (session 20, a probe on
-   the sensitivity rows) 5 of 11 rows failed with the check ("all": 3), 7 without it.
+   0.91 in a correct model, 46: 0.72 to 0.78); "all" repairs 36 but loses 31 and 46. With the
+   bound alone at 0.25 (session 20, a probe on the sensitivity rows) 5 of 11 rows failed with
+   the check ("all": 3), 7 without it.
 7. **One image folded alone** (:mod:`xdg_filter.scorers.relocalise`), which no split can show
    (a side needs two images, and one image's points are all shared): each image is
    re-localised against the finished model from its pairs' 2D-3D correspondences — every
@@ -840,7 +840,7 @@ class ConflictScorer:
         pair_unique = np.where(judged, num_unique, 0.0).reshape(2, -1).sum(0)[judged_pair]
         conflict = float(pair_landed.sum() / pair_unique.sum())
         error = self.standard_error(conflict, pair_landed, pair_unique)
-        return conflict, values, self.lower_bound(conflict, pair_landed, pair_unique), error
+        return conflict, values, self.bound_below(conflict, error), error
 
     def lower_bound(self, conflict: float, landed: np.ndarray, unique: np.ndarray):
         """``conflict`` minus ``bound_z`` standard errors, the pairs as the sampled units (the
@@ -851,9 +851,13 @@ class ConflictScorer:
         sum((landed - conflict * unique) ** 2) / sum(unique) ** 2``. One pair gives no spread:
         its bound is 0 (a split that one pair alone judges is no verdict).
         """
+        return self.bound_below(conflict, self.standard_error(conflict, landed, unique))
+
+    def bound_below(self, conflict: float, error: float | None) -> float | None:
+        """``conflict`` less ``bound_z`` times its standard ``error`` (None: one pair, bound 0);
+        None when ``bound_z`` is None."""
         if self.bound_z is None:
             return None
-        error = self.standard_error(conflict, landed, unique)
         if error is None:
             return 0.0
         return max(0.0, conflict - self.bound_z * error)
