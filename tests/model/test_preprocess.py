@@ -126,6 +126,16 @@ def test_a_folder_or_a_pipe_named_as_an_image_says_what_it_is(tmp_path, kind, me
             read(path)
 
 
+def test_a_name_too_long_for_the_file_system_is_an_image_not_found(tmp_path):
+    """``Path.is_file`` raises for a name past the file system's limit (ENAMETOOLONG) instead
+    of answering False: the image is "not found", an ImageError, not an OSError traceback."""
+    path = tmp_path / ("x" * 300 + ".jpg")
+    with pytest.raises(OSError):
+        path.is_file()
+    with pytest.raises(ImageError, match="image not found: .*xxx.jpg"):
+        load_image(path)
+
+
 def test_an_unreadable_image_is_an_error_naming_it(tmp_path):
     path = tmp_path / "broken.jpg"
     path.write_bytes(b"\xff\xd8 this is not really a jpeg")
