@@ -73,15 +73,17 @@ SENSITIVITY = {
     "sequence_breaks": (8, 4, 12),
     "max_depth": (4, 2, 6),
     "conflict_window": (0.06, 0.03, 0.09),
-    "max_rounds": (3, 2, 5),
+    "max_rounds": (6, 3, 9),
     "max_retries": (8, 4, 12),
     # A ratio above 1: -/+50 % of its margin above 1.
     "relocalise_ratio": (1.5, 1.25, 1.75),
     "transfer_error": (4.0, 2.0, 6.0),
     "contradicted_share": (0.5, 0.25, 0.75),
-    # Rules, not numbers: on and off (max_view_angle: off by default, on at 40 degrees;
-    # verify_splits: the whole models' splits by default, every split, or none).
+    # Rules, not numbers: on and off (rejoin: steps 5 and 8 cut no group of images off;
+    # max_view_angle: off by default, on at 40 degrees; verify_splits: the whole models'
+    # splits by default, every split, or none).
     "keep_across": (True, False),
+    "rejoin": (True, False),
     "max_view_angle": (None, 40.0),
     "verify_splits": ("top", "all", None),
 }

@@ -78,8 +78,9 @@ scorer_option = shared(
     default="auto",
     show_default=True,
     help="auto: --scores files when given, else XDG when its weights are found, else the "
-    "weight-free conflict scorer (maps a private copy of the database one to three times and "
-    "cuts groups of images that contradict each other), or past "
+    "weight-free conflict scorer (maps a private copy of the database once a round, until a "
+    "round removes nothing or after six, and cuts groups of images that contradict each "
+    "other), or past "
     f"{CONFLICT_MAX_IMAGES} images the geometric one. geometric: the match graph only, no "
     "mapping. conflict: always maps. file: reads --scores.",
 )

@@ -712,6 +712,124 @@ def test_the_correct_model_contradicts_the_doppelganger_pairs_and_no_true_pair(
     assert below >= 0.95 * len(doppelgangers)
 
 
+def _groups(num_images: int, edges) -> int:
+    """How many groups of images ``edges`` (image rows) join (single images count)."""
+    parent = list(range(num_images))
+
+    def find(a):
+        while parent[a] != a:
+            a = parent[a]
+        return a
+
+    for a, b in np.asarray(edges).reshape(-1, 2).tolist():
+        parent[find(a)] = find(b)
+    return len({find(a) for a in range(num_images)})
+
+
+def test_the_inliers_that_join_an_image_are_as_many_as_the_mapper_registers_it_through():
+    from xdg_filter.scorers.consistency import JOIN_INLIERS
+
+    mapper = pycolmap.IncrementalPipelineOptions().mapper
+    assert mapper.abs_pose_min_num_inliers == JOIN_INLIERS
+
+
+def test_the_removed_edge_that_joins_a_group_cut_off_best_stays_and_no_other():
+    """Step 8's guard (``rejoining``): two cliques whose every strong edge between them is
+    removed get back the one the model explains best (first in the order), and only it; with
+    a strong edge between them kept, none comes back."""
+    from xdg_filter.scorers.consistency import rejoining
+
+    edges, _ = _two_cliques(4, 1.0)
+    inside = edges[:-1]
+    removed = np.array([(3, 4), (0, 5), (2, 6)])
+    order = np.array([1, 0, 2])  # (0, 5) explains most of its inliers, then (3, 4)
+    assert rejoining(8, inside, removed, order) == [1]
+    assert rejoining(8, np.concatenate([inside, [(1, 7)]]), removed, order) == []
+    assert rejoining(8, inside, removed[:0], order[:0]) == []
+
+
+@pytest.mark.slow
+def test_step_8_cuts_no_correct_model_apart(turntable, turntable_known):
+    """Step 8 told to remove every strong pair between a stretch of the turntable's ring and
+    the rest (with the shares the correct model gives them) would leave the stretch joined by
+    no pair strong enough to register an image through: the guard keeps one, the one whose
+    inliers the model explains most, and no other; a removal that cuts nothing keeps none,
+    and neither does one of pairs the model mostly contradicts."""
+    from xdg_filter.scorers.consistency import JOIN_INLIERS, JOIN_SHARE
+
+    pairs, inliers, view, _, _ = _true_pairs_on(turntable, turntable_known)
+    scorer = ConflictScorer()
+    shares = scorer.contradicted([view], pairs, inliers)
+    stretch = set(range(8))  # image rows of eight neighbouring views
+    strong = [x for x in pairs_inside(view, pairs) if len(inliers[x[0]]) >= JOIN_INLIERS]
+    cut = {pid: shares[pid] for pid, a, b in strong if (a in stretch) != (b in stretch)}
+    assert len(cut) >= 2 and _groups(view.num_images, [x[1:] for x in strong]) == 1
+    after = [(a, b) for pid, a, b in strong if pid not in cut]
+    assert _groups(view.num_images, after) == 2  # the removals alone cut the model
+    assert min(cut.values()) >= JOIN_SHARE  # true pairs: the model explains most inliers
+    best = max(cut, key=lambda pid: cut[pid] * len(inliers[pid]))
+    assert scorer.rejoined([view], pairs, inliers, cut) == {best}
+    one = dict([next(iter(cut.items()))])
+    assert scorer.rejoined([view], pairs, inliers, one) == set()
+    # Pairs the model mostly contradicts join nothing it keeps: a group that only such pairs
+    # join is where they, or the group, are wrong.
+    mostly_wrong = {pid: 0.9 * JOIN_SHARE for pid in cut}
+    assert scorer.rejoined([view], pairs, inliers, mostly_wrong) == set()
+
+
+class _EveryPairInside(ConflictScorer):
+    """A scorer whose step 5 finds every pair inside the sides contradicted, each with the
+    share ``share`` (below tau: each goes)."""
+
+    def __init__(self, share: float, **settings):
+        super().__init__(**settings)
+        self.share = share
+
+    def contradicted_within(self, view, edges, matches, taken):
+        found = super().contradicted_within(view, edges, matches, taken)
+        side = np.zeros(view.num_images, dtype=np.int64)
+        for number, split in enumerate(taken):
+            side[split.group], side[split.other] = 2 * number + 1, 2 * number + 2
+        within = np.flatnonzero(side[edges[:, 0]] == side[edges[:, 1]])
+        assert {k for k, _ in found} <= set(within.tolist())
+        return [(int(k), self.share) for k in within]
+
+
+@pytest.mark.slow
+def test_inside_the_sides_the_contradicted_pairs_leave_no_group_unjoined(turntable, turntable_fold):
+    """Step 5 told that every pair inside the sides of the fold's split is contradicted, the
+    model explaining 60 % of each one's inliers (a contradicted share above its default): the
+    guard (``rejoin``, the default) keeps as few of them as leave the model's images in the
+    groups that the split's own removals leave (joined by pairs strong enough to register an
+    image through), and the round counts them; off, every one goes and the sides fall apart.
+    Told 30 %, the guard keeps none either."""
+    from xdg_filter.scorers.consistency import JOIN_INLIERS
+
+    models, pairs, _ = turntable_fold
+    inliers = _all_inliers(turntable.database_path)
+    (view,) = [ModelView.from_reconstruction(m) for m in models]
+    inside = pairs_inside(view, pairs)
+
+    def groups_kept(p):
+        strong = [(a, b) for pid, a, b in inside if len(inliers[pid]) >= JOIN_INLIERS]
+        kept = [
+            (a, b) for pid, a, b in inside if p[pid] >= 0.8 and len(inliers[pid]) >= JOIN_INLIERS
+        ]
+        assert len(kept) < len(strong)
+        return _groups(view.num_images, kept)
+
+    split_only, _ = ConflictScorer(contradicted_inside=False).score_models(models, pairs, inliers)
+    guarded, details = _EveryPairInside(0.6).score_models(models, pairs, inliers)
+    bare, bare_details = _EveryPairInside(0.6, rejoin=False).score_models(models, pairs, inliers)
+    assert groups_kept(bare) > groups_kept(split_only)  # the sides fall apart
+    assert bare_details["rejoined"] == 0
+    assert groups_kept(guarded) == groups_kept(split_only)
+    assert details["rejoined"] == groups_kept(bare) - groups_kept(split_only)
+    # Pairs the model mostly contradicts (share below JOIN_SHARE) go, joining or not.
+    wrong, wrong_details = _EveryPairInside(0.3).score_models(models, pairs, inliers)
+    assert wrong_details["rejoined"] == 0 and groups_kept(wrong) == groups_kept(bare)
+
+
 @pytest.fixture(scope="module")
 def turntable_fold(turntable):
     """The turntable's first (folded) model and the splits the scorer takes in it, as step 6
@@ -961,6 +1079,12 @@ def test_the_evidence_line_counts_the_images_explained_better_elsewhere_and_the_
     line = looked_at(details, 10)
     assert "4 mapping(s) of a private copy" in line
     assert "; 1 split(s) refuted by the mapping after them and undone" in line
+    assert "join a group" not in line
+    rounds[0]["rejoined"] = 1  # inside a side (step 5), and in step 8
+    details["rejoined"] = 2
+    assert looked_at(details, 10).endswith(
+        "; 3 contradicted pair(s) kept that alone join a group of images"
+    )
 
 
 def test_a_write_to_the_users_database_between_two_copies_is_refused(synthetic, tmp_path):
@@ -1234,6 +1358,48 @@ def test_a_write_to_the_users_database_before_the_fresh_copy_stops_the_rounds(sy
         conn.close()
     assert "another_tool" in tables
     assert list(scratch.iterdir()) == []
+
+
+class _OneImageContradicted(ConflictScorer):
+    """A scorer whose last model (step 8) explains ``share`` of the inliers of every pair of
+    one image (a little more for a pair with more inliers), under a contradicted share of
+    0.75: each goes."""
+
+    def __init__(self, share: float, **settings):
+        super().__init__(contradicted_share=0.75, **settings)
+        self.share = share
+
+    def contradicted(self, views, pairs, inliers):
+        shares = super().contradicted(views, pairs, inliers)
+        view = max(views, key=lambda v: v.num_images)
+        incident = [pid for pid, a, b in pairs_inside(view, pairs) if 0 in (a, b)]
+        self.cut = {pid: self.share + len(inliers[pid]) / 1e5 for pid in incident}
+        return {**shares, **self.cut}
+
+
+@pytest.mark.parametrize(("share", "rejoin"), [(0.6, True), (0.6, False), (0.3, True)])
+def test_step_8_keeps_the_one_pair_that_alone_would_join_an_image_it_contradicts(
+    synthetic, share, rejoin
+):
+    """Step 8 told that the last model explains 60 % of the inliers of every pair of one image
+    (below a contradicted share of 0.75): with the guard the pair whose inliers the model
+    explains most stays (the image is still joined to the rest through it) and the evidence
+    says so; without it every one goes; told 30 % (the model contradicts most of them),
+    every one goes with the guard too."""
+    inputs = _inputs(synthetic.database)
+    pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in inputs.candidates]
+    inliers = _all_inliers(synthetic.database)
+    scorer = _OneImageContradicted(share, rejoin=rejoin)
+    p, details = scorer.score_rounds(synthetic.database, None, pairs, inliers)
+    cut = scorer.cut
+    assert len(cut) >= 2
+    kept = {pid for pid in cut if p[pid] >= 0.8}
+    if rejoin and share >= 0.5:
+        assert kept == {max(cut, key=lambda pid: cut[pid] * len(inliers[pid]))}
+        assert details["rejoined"] == 1
+    else:
+        assert kept == set() and details["rejoined"] == 0
+    assert details["contradicted"] >= len(cut) - len(kept)
 
 
 def test_a_negative_number_of_retries_is_refused():

@@ -109,14 +109,31 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    one image to the other copy in the other: it goes in the same round, before the next
    mapping can use it. (The fold's split removes the pairs across it; the doppelganger pairs
    between two images of one side stayed for the next mapping, which could fold again on
-   them.) ``contradicted_inside=False`` turns it off.
+   them.) ``contradicted_inside=False`` turns it off. **Neither this nor step 8 cuts a group
+   of images off** (``rejoin``, session 22): a pair with a third of its inliers on the other
+   copy (a view that sees both boxes) is contradicted by a share that says how mixed it is,
+   and where such pairs alone join a stretch of views to the rest (duplicates 28: views
+   19-23, held by two pairs of 159-184 inliers, 65-74 % true, and otherwise by pairs of 15-18
+   inliers), removing them leaves the next mapping two models. So the images that the pairs
+   with at least :data:`~xdg_filter.scorers.consistency.JOIN_INLIERS` inliers join (30:
+   pycolmap's ``abs_pose_min_num_inliers``, the fewest through which the mapper registers an
+   image) -- after the split's own removals -- stay joined by such pairs: of the contradicted
+   pairs that alone join a group, the one whose inliers the model explains most stays
+   (:meth:`ConflictScorer.kept_joined`; ``rejoin=False`` turns it off) -- if the model
+   explains at least half of its inliers (``JOIN_SHARE``): a pair it mostly contradicts goes,
+   joining or not. So at the default ``contradicted_share`` (0.5) the guard never acts; it
+   keeps a stricter share from cutting groups off through pairs the model mostly explains
+   (duplicates 28 at 0.75: two models without it, repaired with it). Kept for any share, it
+   lost duplicates 35 (a pair of 15 % true inliers, share 0.26, alone joined a group inside a
+   side; measured on 54 scenes of the table, and stopped there).
 6. **Rounds**: the pairs below tau are set aside (DEGENERATE) in the private copy, which is
-   mapped again, up to ``max_rounds`` times, until a round removes nothing and brings nothing
-   back (step 7): a fold joined through several groups comes apart one layer per round
-   (duplicates seed 0 needed two). **Each mapping checks the splits of whole models that the
-   round before took** (``verify_splits``, session 20): a fold's two groups, mapped again
-   without the pairs that fused them, no longer claim the same places, so their conflict (the
-   same images, every candidate pair of them: :meth:`ConflictScorer.refuted_splits`) falls
+   mapped again until a round removes nothing and brings nothing back (step 7), at most
+   ``max_rounds`` (6) times -- a cap, not a threshold: a fold joined through several groups
+   comes apart one layer per round (duplicates seed 0 needed two, duplicates 16 three).
+   **Each mapping checks the splits of whole models that the round before took**
+   (``verify_splits``, session 20): a fold's two groups, mapped again without the pairs that
+   fused them, no longer claim the same places, so their conflict (the same images, every
+   candidate pair of them: :meth:`ConflictScorer.refuted_splits`) falls
    -- on the sensitivity rows from 0.66-0.90 to 0.11-0.57 -- or no pair of them sees the
    other's unique points at all. A split through a correctly placed model comes back as
    contradictory as before or more (its pairs across gone, the two groups triangulate what
@@ -154,7 +171,8 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    carried into the other image; the pair's share of those landing within ``transfer_error``
    pixels (4) of the matched keypoint is its p when it is below ``contradicted_share`` (0.5):
    a doppelganger pair the model does not use, which a later mapping could still pick up,
-   goes. ``transfer_error=None`` turns it off.
+   goes -- but for a pair that alone joins a group of the model's images (``rejoin``, step 5).
+   ``transfer_error=None`` turns it off.
 
 No dense image x image array: edges, tree and conflicts live on the candidate pairs.
 """
@@ -172,7 +190,12 @@ from xdg_filter.colmap.database import ColmapDatabase
 from xdg_filter.errors import MappingError
 from xdg_filter.faults import pause_point
 from xdg_filter.scorers.base import PairScores, ScoringInputs
-from xdg_filter.scorers.consistency import transferred_shares
+from xdg_filter.scorers.consistency import (
+    JOIN_INLIERS,
+    JOIN_SHARE,
+    rejoining,
+    transferred_shares,
+)
 from xdg_filter.scorers.model_view import ModelView, cell_index
 from xdg_filter.scorers.relocalise import misplaced_images
 from xdg_filter.scorers.splits import (
@@ -222,9 +245,10 @@ class ConflictScorer:
     ``min_projected`` (20), ``max_splits`` (64), ``pair_cuts`` (8), ``sequence_breaks`` (8;
     step 2's capture-order candidates, 0 turns them off), ``max_depth`` (4),
     ``conflict_window`` (0.06) and ``keep_across`` (True; step 4),
-    ``occlusion_margin`` (1.1), ``max_rounds`` (3), ``relocalise_ratio`` (1.5; step 7),
+    ``occlusion_margin`` (1.1), ``max_rounds`` (6), ``relocalise_ratio`` (1.5; step 7),
     ``transfer_error`` (4.0) and ``contradicted_share`` (0.5; step 8, and inside the sides of
-    a taken split in every round: ``contradicted_inside``, True); ``pair_rule`` ("used";
+    a taken split in every round: ``contradicted_inside``, True; neither cuts a group of images
+    off: ``rejoin``, True); ``pair_rule`` ("used";
     "conflict" is the measured alternative); ``max_view_angle`` (None; step 3's measured
     alternative); ``verify_splits`` ("top": the whole models' splits; "all" or None) and
     ``max_retries`` (8; step 6's check of a round's splits against the next mapping).
@@ -248,7 +272,7 @@ class ConflictScorer:
         occlusion_margin: float = 1.1,
         pair_rule: str = "used",
         split_measure: str = "pooled",
-        max_rounds: int = 3,
+        max_rounds: int = 6,
         relocalise_ratio: float | None = 1.5,
         transfer_error: float | None = 4.0,
         contradicted_share: float = 0.5,
@@ -261,6 +285,7 @@ class ConflictScorer:
         verify_splits: str | None = "top",
         max_retries: int = 8,
         level_z: float | None = LEVEL_Z,
+        rejoin: bool = True,
     ):
         if not 0.0 < min_conflict < 1.0:
             raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
@@ -301,6 +326,7 @@ class ConflictScorer:
         self.sequence_breaks = sequence_breaks
         self.bound_z = bound_z
         self.level_z = level_z
+        self.rejoin = rejoin  # steps 5 and 8 cut no group of images off (step 5)
         self.contradicted_share = contradicted_share
         self.pair_rule = pair_rule
         self.split_measure = split_measure
@@ -470,10 +496,13 @@ class ConflictScorer:
             ]
             shares = self.contradicted(views, alive, inliers)
             below = min(self.contradicted_share, KEEP_THRESHOLD)
+            removed = {pid: v for pid, v in shares.items() if v < below}
+            back = self.rejoined(views, alive, inliers, removed) if self.rejoin else set()
             for pid, v in shares.items():
-                if v < self.contradicted_share:
+                if v < self.contradicted_share and pid not in back:
                     p[pid] = min(p[pid], v)
-            details["contradicted"] = sum(v < below for v in shares.values())  # now removed
+            details["contradicted"] = len(removed) - len(back)  # now removed
+            details["rejoined"] = len(back)
         details["mappings"] = mappings
         last = details["rounds"][0]
         details["pairs_judged"] = last["pairs_judged"]
@@ -489,7 +518,7 @@ class ConflictScorer:
         step 7 reads them (evidence of where an image belongs), and ``details`` lists in
         ``restored_pair_ids`` those of them that fit a misplaced image's better pose."""
         p = {pid: 1.0 for pid, _, _ in pairs}
-        judged, splits_taken, relocated, inside_removed = set(), [], [], 0
+        judged, splits_taken, relocated, inside_removed, rejoined = set(), [], [], 0, 0
         taken_groups = []  # (measure, image ids of one side, of the other, conflict): step 6
         restored: set[int] = set()
         outside = 0
@@ -532,6 +561,14 @@ class ConflictScorer:
             if taken and self.contradicted_inside and self.transfer_error is not None:
                 # Inside the sides (step 5): pairs of two consistently placed images.
                 found = self.contradicted_within(view, edges, matches, taken)
+                if self.rejoin and any(JOIN_SHARE <= v < KEEP_THRESHOLD for _, v in found):
+                    # Not where it would cut a side apart: the pairs across the taken splits
+                    # are meant to go, the ones inside a side not to leave a group unjoined.
+                    alive = np.array([p[int(q)] >= KEEP_THRESHOLD for q in pair_ids], dtype=bool)
+                    below = {k: v for k, v in found if v < KEEP_THRESHOLD}
+                    back = set(self.kept_joined(view, edges, inlier_counts, alive, below))
+                    rejoined += len(back)
+                    found = [(k, v) for k, v in found if k not in back]
                 for k, value in found:
                     p[int(pair_ids[k])] = min(p[int(pair_ids[k])], value)
                 inside_removed += sum(value < KEEP_THRESHOLD for _, value in found)
@@ -582,6 +619,7 @@ class ConflictScorer:
             "splits": splits_taken,
             "misplaced_images": relocated,
             "contradicted_inside": inside_removed,
+            "rejoined": rejoined,
             "restored_pair_ids": sorted(restored),
             "observations_outside_frame": outside,
             "taken_groups": taken_groups,
@@ -659,6 +697,43 @@ class ConflictScorer:
                 if share == share:  # NaN: too few inliers on 3D points to judge
                     shares[pid] = share
         return shares
+
+    def rejoined(self, views: list[ModelView], pairs, inliers, removed: dict) -> set[int]:
+        """Step 8's guard: of the ``removed`` pairs (pair id -> transferred share), those that
+        stay so that step 8 cuts no model of the last mapping apart (:meth:`kept_joined`)."""
+        back: set[int] = set()
+        if not any(v >= JOIN_SHARE for v in removed.values()):
+            return back  # (the default contradicted share: nothing to look at)
+        for view in views:
+            inside = pairs_inside(view, pairs)
+            if not any(pid in removed for pid, _, _ in inside):
+                continue
+            edges = np.array([(a, b) for _, a, b in inside], dtype=np.int64)
+            counts = np.array(
+                [0 if inliers.get(pid) is None else len(inliers[pid]) for pid, _, _ in inside]
+            )
+            gone = {k: removed[pid] for k, (pid, _, _) in enumerate(inside) if pid in removed}
+            alive = np.ones(len(inside), dtype=bool)
+            back.update(inside[k][0] for k in self.kept_joined(view, edges, counts, alive, gone))
+        return back
+
+    def kept_joined(self, view: ModelView, edges, counts, alive, removed: dict) -> list[int]:
+        """Which of the ``removed`` edges (edge index -> the share of its inliers the model
+        explains) stay so that their removal cuts no group of the model's images apart: the
+        images that the ``alive`` edges with at least :data:`JOIN_INLIERS` inliers join (as
+        many as the mapper needs to register an image through them) stay joined by such
+        edges. Where the removals would leave a group with none, the removed edge of which the
+        model explains most inliers (share x inliers) stays
+        (:func:`~xdg_filter.scorers.consistency.rejoining`)."""
+        strong = np.asarray(counts) >= JOIN_INLIERS
+        gone = [k for k in removed if strong[k] and alive[k] and removed[k] >= JOIN_SHARE]
+        if not gone:
+            return []
+        kept = strong & alive
+        kept[list(removed)] = False
+        explained = np.array([removed[k] * counts[k] for k in gone], dtype=np.float64)
+        order = np.argsort(-explained, kind="stable")
+        return [gone[e] for e in rejoining(view.num_images, edges[kept], edges[gone], order)]
 
     def pair_usage(self, view: ModelView, edges: np.ndarray, matches: list):
         """Per pair: share of inliers fused into one 3D point, and the 1/(n-1) edge weight."""
@@ -985,6 +1060,11 @@ def looked_at(details: dict, num_pairs: int) -> str:
         + (
             f", {details['contradicted']} pair(s) the last model contradicts"
             if details.get("contradicted")
+            else ""
+        )
+        + (
+            f"; {kept} contradicted pair(s) kept that alone join a group of images"
+            if (kept := sum(r.get("rejoined", 0) for r in rounds) + details.get("rejoined", 0))
             else ""
         )
     )

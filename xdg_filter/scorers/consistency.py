@@ -29,6 +29,12 @@ from xdg_filter.scorers.model_view import ModelView
 from xdg_filter.scorers.relocalise import carried_inliers, incident_edges
 
 MIN_TRANSFERABLE = 15  # as many as the least a pair needs to be a candidate (--min-inliers)
+# pycolmap's (and COLMAP's) abs_pose_min_num_inliers: an image whose pairs with the model hold
+# fewer inliers than this is not registered through them.
+JOIN_INLIERS = 30
+# A pair of which the model explains at least this share of inliers is, by the model's own
+# account, mostly true: a group of images that such a pair alone joins is not cut off.
+JOIN_SHARE = 0.5
 
 
 def transferred_shares(
@@ -54,3 +60,34 @@ def transferred_shares(
         )
         judged += np.bincount(owner, minlength=len(edges))
     return np.where(judged >= MIN_TRANSFERABLE, within / np.maximum(judged, 1), np.nan)
+
+
+def rejoining(
+    num_images: int, kept: np.ndarray, removed: np.ndarray, removed_order: np.ndarray
+) -> list[int]:
+    """Which ``removed`` edges (indices) to keep so that the removals cut no group of images
+    apart: the images joined by ``kept`` and ``removed`` edges together stay joined.
+
+    ``kept`` and ``removed`` are edges (image rows) strong enough to register an image through
+    (:data:`JOIN_INLIERS`); ``removed_order`` ranks the removed ones, the first kept first
+    (Kruskal over the groups the kept edges leave: the fewest edges, the best ones).
+    The conflict scorer's steps 5 and 8 pass only removed pairs the model mostly explains
+    (:data:`JOIN_SHARE`).
+    """
+    parent = np.arange(num_images)
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for a, b in kept.reshape(-1, 2).tolist():
+        parent[find(a)] = find(b)
+    back = []
+    for e in removed_order.tolist():
+        a, b = find(int(removed[e, 0])), find(int(removed[e, 1]))
+        if a != b:
+            parent[a] = b
+            back.append(int(e))
+    return back
