@@ -27,6 +27,7 @@ import numpy as np
 
 from xdg_filter.scorers.model_view import ModelView
 from xdg_filter.scorers.relocalise import carried_inliers, incident_edges
+from xdg_filter.scorers.splits import maximum_spanning_tree
 
 MIN_TRANSFERABLE = 15  # as many as the least a pair needs to be a candidate (--min-inliers)
 # pycolmap's (and COLMAP's) abs_pose_min_num_inliers: an image whose pairs with the model hold
@@ -74,20 +75,12 @@ def rejoining(
     The conflict scorer's steps 5 and 8 pass only removed pairs the model mostly explains
     (:data:`JOIN_SHARE`).
     """
-    parent = np.arange(num_images)
-
-    def find(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    for a, b in kept.reshape(-1, 2).tolist():
-        parent[find(a)] = find(b)
-    back = []
-    for e in removed_order.tolist():
-        a, b = find(int(removed[e, 0])), find(int(removed[e, 1]))
-        if a != b:
-            parent[a] = b
-            back.append(int(e))
-    return back
+    kept = kept.reshape(-1, 2)
+    # One maximum spanning forest: every kept edge weighs more than any removed one, and the
+    # removed ones weigh in their order (``removed_order`` is a permutation of them).
+    rank = np.empty(len(removed_order), dtype=np.float64)
+    rank[removed_order] = np.arange(len(removed_order), 0, -1)
+    edges = np.concatenate([kept, removed.reshape(-1, 2)])
+    weights = np.concatenate([np.full(len(kept), len(removed_order) + 1.0), rank])
+    chosen = maximum_spanning_tree(num_images, edges, weights)
+    return [int(e) - len(kept) for e in chosen.tolist() if e >= len(kept)]
