@@ -251,11 +251,17 @@ def test_of_the_splits_near_the_largest_conflict_the_weakest_cut_is_taken():
         ConflictScorer(conflict_window=-0.1)
 
 
+def _bound(scorer, conflict, landed, unique):
+    """The split's bound as ``split_conflict`` computes it: the conflict less ``bound_z``
+    standard errors over its pairs."""
+    return scorer.bound_below(conflict, scorer.standard_error(conflict, landed, unique))
+
+
 def test_the_bound_of_a_split_judged_by_pairs_that_agree_is_its_conflict():
     scorer = ConflictScorer()  # bound_z = 2
     unique = np.array([40.0, 60.0, 100.0])
     landed = 0.8 * unique  # every pair: 80 % in the other side's own cells
-    assert scorer.lower_bound(0.8, landed, unique) == pytest.approx(0.8)
+    assert _bound(scorer, 0.8, landed, unique) == pytest.approx(0.8)
 
 
 def test_the_bound_is_the_conflict_less_bound_z_standard_errors_over_the_pairs():
@@ -264,13 +270,11 @@ def test_the_bound_is_the_conflict_less_bound_z_standard_errors_over_the_pairs()
     conflict = landed.sum() / unique.sum()
     n = len(unique)
     se = np.sqrt(n / (n - 1) * np.sum((landed - conflict * unique) ** 2)) / unique.sum()
-    assert ConflictScorer().lower_bound(conflict, landed, unique) == pytest.approx(
-        conflict - 2 * se
-    )
-    assert ConflictScorer(bound_z=1.0).lower_bound(conflict, landed, unique) == pytest.approx(
+    assert _bound(ConflictScorer(), conflict, landed, unique) == pytest.approx(conflict - 2 * se)
+    assert _bound(ConflictScorer(bound_z=1.0), conflict, landed, unique) == pytest.approx(
         conflict - se
     )
-    assert ConflictScorer(bound_z=None).lower_bound(conflict, landed, unique) is None
+    assert _bound(ConflictScorer(bound_z=None), conflict, landed, unique) is None
 
 
 def test_few_pairs_that_disagree_bound_a_split_lower_than_many_that_agree():
@@ -279,13 +283,13 @@ def test_few_pairs_that_disagree_bound_a_split_lower_than_many_that_agree():
     # pairs whose shares spread little (0.55 / 0.65).
     few = np.full(6, 50.0), np.tile([10.0, 50.0], 3)
     many = np.full(60, 50.0), np.tile([27.5, 32.5], 30)
-    low = scorer.lower_bound(0.6, few[1], few[0])
-    high = scorer.lower_bound(0.6, many[1], many[0])
+    low = _bound(scorer, 0.6, few[1], few[0])
+    high = _bound(scorer, 0.6, many[1], many[0])
     assert low < scorer.min_conflict <= high < 0.6
     # One pair gives no spread to bound it by: no verdict, whatever its share.
-    assert scorer.lower_bound(0.95, np.array([95.0]), np.array([100.0])) == 0.0
+    assert _bound(scorer, 0.95, np.array([95.0]), np.array([100.0])) == 0.0
     # A bound is a share: never below 0.
-    assert scorer.lower_bound(0.1, np.array([0.0, 20.0]), np.array([100.0, 100.0])) == 0.0
+    assert _bound(scorer, 0.1, np.array([0.0, 20.0]), np.array([100.0, 100.0])) == 0.0
 
 
 def test_a_bound_of_zero_or_fewer_standard_errors_is_refused():
@@ -650,7 +654,7 @@ def test_the_standard_error_of_a_split_is_read_over_its_pairs():
     assert error(conflict, landed, unique) == pytest.approx(
         np.sqrt(3 / 2 * np.sum((landed - conflict * unique) ** 2)) / 300.0
     )
-    assert ConflictScorer(bound_z=1.5).lower_bound(conflict, landed, unique) == pytest.approx(
+    assert _bound(ConflictScorer(bound_z=1.5), conflict, landed, unique) == pytest.approx(
         conflict - 1.5 * error(conflict, landed, unique)
     )
 

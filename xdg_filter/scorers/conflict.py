@@ -43,7 +43,7 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    directions, the split's the share pooled over its judged directions. (Plain occupancy, "j
    observes some unique-to-B point there", saturated on dense real images: the fountain
    control scored 0.92.) **Its bound**: the split's conflict less ``bound_z`` (2) standard
-   errors over its judged pairs (:meth:`ConflictScorer.lower_bound`). A fold's split is judged
+   errors over its judged pairs (:meth:`ConflictScorer.standard_error`). A fold's split is judged
    by dozens of pairs that agree (the folded first models of 139 rendered scenes, duplicates,
    turntable, both boxes and street: the largest conflict 0.56-0.98 over 28-203 pairs, its
    bound at most 0.043 lower); a split of a correct model that reaches a share near a fold's
@@ -326,7 +326,7 @@ class ConflictScorer:
         self.sequence_breaks = sequence_breaks
         self.bound_z = bound_z
         self.level_z = level_z
-        self.rejoin = rejoin  # steps 5 and 8 cut no group of images off (step 5)
+        self.rejoin = rejoin  # steps 5 and 8 cut no group of images off (see step 5)
         self.contradicted_share = contradicted_share
         self.pair_rule = pair_rule
         self.split_measure = split_measure
@@ -917,17 +917,6 @@ class ConflictScorer:
         error = self.standard_error(conflict, pair_landed, pair_unique)
         return conflict, values, self.bound_below(conflict, error), error
 
-    def lower_bound(self, conflict: float, landed: np.ndarray, unique: np.ndarray):
-        """``conflict`` minus ``bound_z`` standard errors, the pairs as the sampled units (the
-        points of one pair are not independent: one pair's view decides them all together).
-
-        The ratio estimator's variance over ``n`` pairs, pair ``k`` with ``landed[k]`` of its
-        ``unique[k]`` visible unique points in the other side's own cells: ``n / (n - 1) *
-        sum((landed - conflict * unique) ** 2) / sum(unique) ** 2``. One pair gives no spread:
-        its bound is 0 (a split that one pair alone judges is no verdict).
-        """
-        return self.bound_below(conflict, self.standard_error(conflict, landed, unique))
-
     def bound_below(self, conflict: float, error: float | None) -> float | None:
         """``conflict`` less ``bound_z`` times its standard ``error`` (None: one pair, bound 0);
         None when ``bound_z`` is None."""
@@ -939,8 +928,15 @@ class ConflictScorer:
 
     @staticmethod
     def standard_error(conflict: float, landed: np.ndarray, unique: np.ndarray) -> float | None:
-        """The pooled conflict's standard error over its ``n`` pairs (the ratio estimator's:
-        see :meth:`lower_bound`); None for one pair (no spread to read)."""
+        """The pooled conflict's standard error over its ``n`` pairs, the pairs as the sampled
+        units (the points of one pair are not independent: one pair's view decides them all
+        together); None for one pair (no spread to read: its bound is 0, a split that one pair
+        alone judges is no verdict).
+
+        The ratio estimator's variance over ``n`` pairs, pair ``k`` with ``landed[k]`` of its
+        ``unique[k]`` visible unique points in the other side's own cells: ``n / (n - 1) *
+        sum((landed - conflict * unique) ** 2) / sum(unique) ** 2``.
+        """
         n = len(landed)
         if n < 2:
             return None
