@@ -1303,7 +1303,7 @@ def test_a_write_to_the_users_database_before_a_roll_backs_fresh_copy_stops_the_
     """A refuted split's round maps a fresh copy of the user's database (step 6): another
     process's write since the first copy (here while the split is checked) stops the scorer
     with DatabaseChanged before that copy is mapped; the user's rows unchanged, no temporary
-    folder left."""
+    folder left, and the bar the refutation raised does not outlive the failed run."""
     from xdg_filter.errors import DatabaseChanged
 
     class Meddling(_Refuted):
@@ -1318,6 +1318,7 @@ def test_a_write_to_the_users_database_before_a_roll_backs_fresh_copy_stops_the_
     with pytest.raises(DatabaseChanged, match="another process wrote to the database"):
         scorer.score_rounds(synthetic.database, None, pairs, _all_inliers(synthetic.database))
     assert len(scorer.checked) == 1 and len(scorer.seen) == 2  # re-judged, not mapped again
+    assert scorer._bar == 0.0  # the bar the refuted split raised ends with the run
     assert row_hashes(synthetic.database) == before
     assert list(scratch.iterdir()) == []
 

@@ -402,7 +402,6 @@ class ConflictScorer:
         settings maps once).
         """
         p = {pid: 1.0 for pid, _, _ in pairs}
-        num_images = len({i for _, a, b in pairs for i in (a, b)})  # for the progress bar
         details: dict = {
             "rounds": [],
             "mapping_seconds": 0.0,
@@ -410,6 +409,42 @@ class ConflictScorer:
             "refuted_splits": [],
         }
         self._bar = 0.0
+        try:
+            views, details["mappings"] = self._map_rounds(
+                database, images, pairs, inliers, first, p, details
+            )
+        finally:
+            self._bar = 0.0  # this run's: a later call starts without it, even after an error
+        if self.transfer_error is not None:
+            # Step 8: the last mapping is the scorer's best view of the scene; a pair most of
+            # whose inliers it contradicts goes (p = the share it explains). Not the pairs of
+            # an image the last round found misplaced: no mapping followed, this model still
+            # holds it at the wrong place, and step 7 has judged its pairs at the better one.
+            moved = {m["image_id"] for m in details["rounds"][-1]["misplaced_images"]}
+            alive = [
+                pair
+                for pair in pairs
+                if p[pair[0]] >= KEEP_THRESHOLD and pair[1] not in moved and pair[2] not in moved
+            ]
+            shares = self.contradicted(views, alive, inliers)
+            below = min(self.contradicted_share, KEEP_THRESHOLD)
+            removed = {pid: v for pid, v in shares.items() if v < below}
+            back = self.rejoined(views, alive, inliers, removed) if self.rejoin else set()
+            for pid, v in shares.items():
+                if v < self.contradicted_share and pid not in back:
+                    p[pid] = min(p[pid], v)
+            details["contradicted"] = len(removed) - len(back)  # now removed
+            details["rejoined"] = len(back)
+        last = details["rounds"][0]
+        details["pairs_judged"] = last["pairs_judged"]
+        details["pairs_not_judged_kept"] = last["pairs_not_judged_kept"]
+        details["mapping_seconds"] = round(details["mapping_seconds"], 3)
+        return p, details
+
+    def _map_rounds(self, database, images, pairs, inliers, first, p, details):
+        """Steps 6-7's loop: map, score, set aside, map again; updates ``p`` and ``details``
+        in place and returns the last round's models and how many mappings it took."""
+        num_images = len({i for _, a, b in pairs for i in (a, b)})  # for the progress bar
         previous = None  # the last round scored: its model, p before it, the splits it took
         with tempfile.TemporaryDirectory(prefix="xdg-conflict-") as scratch:
             copy = Path(scratch) / "database.db"
@@ -449,7 +484,9 @@ class ConflictScorer:
                         retries += 1
                         details["refuted_splits"] += [record for _, record in wrong]
                         self._bar = max(self._bar, min(measure for measure, _ in wrong))
-                        views, p = previous["views"], dict(previous["p"])
+                        views = previous["views"]
+                        p.clear()  # the caller's dict: restored in place
+                        p.update(previous["p"])
                         details["rounds"].pop()
                         rolled_back = True
                 before = dict(p)
@@ -482,33 +519,7 @@ class ConflictScorer:
                     newly = [pid for pid, _, _ in pairs if p[pid] < KEEP_THRESHOLD]
                 set_aside(copy, newly)
                 pause_point("conflict-next-round")  # a test interrupts here: a copy edited
-        self._bar = 0.0  # this run's: a later score_models call starts without it
-        if self.transfer_error is not None:
-            # Step 8: the last mapping is the scorer's best view of the scene; a pair most of
-            # whose inliers it contradicts goes (p = the share it explains). Not the pairs of
-            # an image the last round found misplaced: no mapping followed, this model still
-            # holds it at the wrong place, and step 7 has judged its pairs at the better one.
-            moved = {m["image_id"] for m in details["rounds"][-1]["misplaced_images"]}
-            alive = [
-                pair
-                for pair in pairs
-                if p[pair[0]] >= KEEP_THRESHOLD and pair[1] not in moved and pair[2] not in moved
-            ]
-            shares = self.contradicted(views, alive, inliers)
-            below = min(self.contradicted_share, KEEP_THRESHOLD)
-            removed = {pid: v for pid, v in shares.items() if v < below}
-            back = self.rejoined(views, alive, inliers, removed) if self.rejoin else set()
-            for pid, v in shares.items():
-                if v < self.contradicted_share and pid not in back:
-                    p[pid] = min(p[pid], v)
-            details["contradicted"] = len(removed) - len(back)  # now removed
-            details["rejoined"] = len(back)
-        details["mappings"] = mappings
-        last = details["rounds"][0]
-        details["pairs_judged"] = last["pairs_judged"]
-        details["pairs_not_judged_kept"] = last["pairs_not_judged_kept"]
-        details["mapping_seconds"] = round(details["mapping_seconds"], 3)
-        return p, details
+        return views, mappings
 
     def score_models(
         self, models, pairs, inliers, set_aside_pairs=()
