@@ -490,3 +490,58 @@ def test_the_readme_python_example_runs(synthetic, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     exec(compile(code, "README.md", "exec"), {})
     assert (tmp_path / "db.db.xdg-undo.sqlite").exists()
+
+
+def _lengthen_names(database, length=5_000):
+    """Every image's name made ``length`` characters longer (kept unique, its end kept)."""
+    with sqlite3.connect(database) as db:
+        for image_id, name in db.execute("SELECT image_id, name FROM images").fetchall():
+            new = f"{image_id}{'7' * length}_{name}"
+            db.execute("UPDATE images SET name = ? WHERE image_id = ?", (new, image_id))
+    db.close()
+
+
+def test_names_of_5000_characters_leave_the_summary_one_screen_and_the_json_whole(synthetic):
+    """The summary echoed each removed pair's names whole: 41 kB of stderr for five pairs.
+    Each name is now cut to its start and end with its length; the JSON keeps every name."""
+    _lengthen_names(synthetic.database)
+    result = xdg(synthetic.database, "--scorer", "geometric", "--dry-run")
+    assert result.exit_code == 0, result.stderr
+    assert len(result.stderr) < 4000
+    lines = [line for line in result.stderr.splitlines() if "p=" in line]
+    assert lines and all("_frame0000" in line and "characters)" in line for line in lines)
+    code, report = xdg_json(synthetic.database, "--scorer", "geometric", "--dry-run")
+    assert code == 0 and report["pairs"]["removed"] > 0
+    assert all(len(pair["image1"]) > 5_000 for pair in report["removed"])
+
+
+def test_an_error_that_quotes_a_name_of_5000_characters_is_cut_short(synthetic, tmp_path):
+    """An error message quotes a path whole unless a run of characters passes 1,000 (a name
+    of 5,000 characters in "image not found: ..."): cut to its start and end, exit code kept."""
+    pytest.importorskip("torch")
+    import torch
+    from helpers.random_models import random_xdg
+
+    weights = tmp_path / "small.pth"
+    torch.save(random_xdg(0).state_dict(), weights)
+    _lengthen_names(synthetic.database)
+    images = tmp_path / "images"
+    images.mkdir()
+    result = xdg(synthetic.database, "--images", images, "--scorer", "xdg", "--weights",
+                 weights, "--resolution", 56, "--no-score-cache")  # fmt: skip
+    assert result.exit_code == ExitCode.IMAGES
+    (line,) = [line for line in result.stderr.splitlines() if "error:" in line]
+    assert "image not found" in line and "characters)" in line and len(line) < 1500
+    assert str(images) in line  # the folder itself, a path under 1,000 characters, whole
+
+
+def test_clip_words_cuts_only_runs_longer_than_its_limit():
+    from xdg_filter.errors import clip, clip_words
+
+    assert clip("short") == "short"
+    assert clip("a" * 70 + "b" * 30, 60) == "a" * 40 + "..." + "b" * 20 + " (100 characters)"
+    text = f"kept /a/path {'x' * 20}\nnext {'y' * 30}z end"
+    assert (
+        clip_words(text, 25)
+        == f"kept /a/path {'x' * 20}\nnext {'y' * 17}...{'y' * 7}z (31 characters) end"
+    )

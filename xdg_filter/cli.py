@@ -31,7 +31,13 @@ from xdg_filter.colmap.edit import RemoveMode, commit_mark, interrupted_after
 from xdg_filter.colmap.mapping import MAPPERS
 from xdg_filter.defaults import COMPILE_MIN_PAIRS, DEFAULT_LOCK_TIMEOUT, DEFAULT_THRESHOLD
 from xdg_filter.distributed import DistributedScorer, Worker
-from xdg_filter.errors import Interrupted, MappingError, XdgFilterError, exit_code_table
+from xdg_filter.errors import (
+    Interrupted,
+    MappingError,
+    XdgFilterError,
+    clip_words,
+    exit_code_table,
+)
 from xdg_filter.evaluate.sweep import format_sweep_table
 from xdg_filter.faults import pause_point
 from xdg_filter.launch import from_environment
@@ -389,7 +395,7 @@ def filter_handler(options: FilterOptions, make, *, quiet: bool, as_json: bool) 
         click.echo(report.summary(), err=True)
     else:
         for warning in report.warnings:
-            click.echo(f"xdg-filter: warning: {warning}", err=True)
+            click.echo(f"xdg-filter: warning: {clip_words(warning)}", err=True)
     if as_json:
         click.echo(json.dumps(report.to_json(), indent=2))
     if report.mapping_error:

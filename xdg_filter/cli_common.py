@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from xdg_filter.errors import XdgFilterError
+from xdg_filter.errors import XdgFilterError, clip_words
 from xdg_filter.launch import from_environment
 
 
@@ -16,5 +16,5 @@ def fail(err: XdgFilterError) -> None:
         who = from_environment().who
     except XdgFilterError:  # torchrun's variables are what is wrong
         who = "xdg-filter"
-    click.echo(f"{who}: error: {err}", err=True)
+    click.echo(f"{who}: error: {clip_words(str(err))}", err=True)  # a 5,000-character name
     sys.exit(int(err.code))

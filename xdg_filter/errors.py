@@ -6,6 +6,7 @@ its ``meaning`` texts (``exit_code_table``).
 
 from __future__ import annotations
 
+import re
 from enum import IntEnum
 
 
@@ -49,6 +50,25 @@ def exit_code_table(markdown: bool = False) -> str:
         rows += [f"| {code.value} | {code.meaning} |" for code in ExitCode]
         return "\n".join(rows)
     return "\n".join(f"{code.value:>5}  {code.meaning}" for code in ExitCode)
+
+
+def clip(text: str, width: int = 80) -> str:
+    """``text`` cut to about ``width`` characters, its start and its end (where names differ:
+    ``..._frame000001.png``), its length said: a damaged file's 5 MB "name" was echoed whole
+    into an error message, image names of 5,000 characters filled the summary."""
+    if len(text) <= width:
+        return text
+    tail = width // 3
+    return f"{text[: width - tail]}...{text[-tail:]} ({len(text):,} characters)"
+
+
+LONGEST_WORD = 1000  # no path a person types is longer; a name this long is unreadable anyway
+
+
+def clip_words(text: str, longest: int = LONGEST_WORD) -> str:
+    """``text`` with every run of more than ``longest`` non-space characters clipped, the rest
+    (paths, numbers, the lines) as it is: for messages that quote a name or pycolmap's words."""
+    return re.sub(rf"\S{{{longest + 1},}}", lambda m: clip(m.group(), longest), text)
 
 
 class XdgFilterError(Exception):

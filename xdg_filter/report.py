@@ -8,9 +8,11 @@ from pathlib import Path
 from xdg_filter.colmap.database import CandidatePair, PairListing
 from xdg_filter.colmap.edit import EditResult, undo_command
 from xdg_filter.colmap.mapping import MappingResult
+from xdg_filter.errors import clip, clip_words
 from xdg_filter.graph import Components
 
 SCHEMA_VERSION = 1
+NAME_WIDTH = 120  # the summary's pair lines; the JSON has every name whole
 
 
 @dataclass
@@ -130,7 +132,8 @@ class Report:
         )
         for p in sorted(self.removed, key=lambda p: self.p_match[p.pair_id])[:5]:
             lines.append(
-                f"      {p.name1}  {p.name2}  p={self.p_match[p.pair_id]:.3f}  "
+                f"      {clip(p.name1, NAME_WIDTH)}  {clip(p.name2, NAME_WIDTH)}  "
+                f"p={self.p_match[p.pair_id]:.3f}  "
                 f"inliers={p.num_inliers}"
             )
         if len(self.removed) > 5:
@@ -160,7 +163,7 @@ class Report:
             lines.append(f"  MAPPING     failed: {self.mapping_error}")
         for warning in self.warnings:
             lines.append(f"  WARNING     {warning}")
-        return "\n".join(lines)
+        return clip_words("\n".join(lines))  # a warning that quotes a name
 
 
 def fmt_sizes(components: Components, limit: int = 8) -> str:

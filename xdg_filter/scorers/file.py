@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from xdg_filter.colmap.database import CandidatePair, image_pair_to_pair_id
-from xdg_filter.errors import ScoresError
+from xdg_filter.errors import ScoresError, clip
 from xdg_filter.scorers.base import PairScores, ScoringInputs
 
 COLUMNS = ("image1", "image2", "p_match", "inliers", "pair_id")
@@ -176,7 +176,7 @@ def match_scores_to_pairs(
 def shorten(items: Sequence[str], limit: int = 10, width: int = 80) -> str:
     """The first ``limit`` items, each cut to ``width`` characters (a 5 MB "name" in a damaged
     file was echoed whole into the error message)."""
-    cut = [i if len(i) <= width else f"{i[:width]}... ({len(i):,} characters)" for i in items]
+    cut = [clip(i, width) for i in items]
     shown = ", ".join(cut[:limit])
     return shown + (f", ... ({len(items) - limit} more)" if len(items) > limit else "")
 
