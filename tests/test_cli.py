@@ -545,3 +545,20 @@ def test_clip_words_cuts_only_runs_longer_than_its_limit():
         clip_words(text, 25)
         == f"kept /a/path {'x' * 20}\nnext {'y' * 17}...{'y' * 7}z (31 characters) end"
     )
+
+
+@pytest.mark.parametrize("what", ["missing", "a file", "a pipe"])
+def test_an_images_path_that_is_no_folder_is_refused_saying_what_it_is(synthetic, tmp_path, what):
+    """``--images`` naming a file or a pipe said "the image folder does not exist" of a path
+    that exists; now "not a folder", before anything is scored or edited."""
+    path = tmp_path / "images"
+    if what == "a file":
+        path.write_text("x")
+    elif what == "a pipe":
+        os.mkfifo(path)
+    before = file_hash(synthetic.database)
+    result = xdg(synthetic.database, "--images", path, "--scorer", "conflict")
+    assert result.exit_code == ExitCode.IMAGES
+    said = "does not exist" if what == "missing" else "not a folder"
+    assert f"{path}: " in result.stderr and said in result.stderr, result.stderr
+    assert file_hash(synthetic.database) == before

@@ -384,8 +384,11 @@ def map_models(
 
 
 def check_image_folder(images: Path | None) -> None:
-    if images is not None and not images.is_dir():
-        raise ImageError(f"{images}: the image folder does not exist (--images)")
+    if images is None or images.is_dir():
+        return
+    if images.exists():  # a file, a pipe (a link to nothing does not exist)
+        raise ImageError(f"{images}: not a folder (--images names the folder of the images)")
+    raise ImageError(f"{images}: the image folder does not exist (--images)")
 
 
 def check_image_names_inside(images: Path | None, image_names: dict[int, str]) -> None:
