@@ -18,6 +18,7 @@ from xdg_filter.scorers import ScorerOptions, make_scorer
 from xdg_filter.scorers.base import ScoringInputs
 from xdg_filter.scorers.conflict import (
     ConflictScorer,
+    Split,
     first_reconstruction,
     maximum_spanning_tree,
     pairs_inside,
@@ -925,10 +926,17 @@ def _moved_to_its_twins_place(turntable, rec):
     """The turntable's correct model with one image of copy A moved to its twin's place (the
     half turn, in the model's frame), observing nothing there; and every verified pair of the
     model's images: (view, moved row, pairs [(pair_id, row1, row2)], inliers)."""
-    from xdg_filter.demo.fold import similarity_from_poses
+    view, pairs, inliers = _view_and_pairs(turntable, rec)
+    moved = next(k for k, n in enumerate(view.names) if turntable.images[n].copy == "A")
+    _to_twins_place(turntable, rec, view, [moved])
+    return view, moved, pairs, inliers
 
+
+def _view_and_pairs(turntable, rec):
+    """The model as a view, every verified pair of its images [(pair_id, row1, row2)] (the
+    doppelgangers too) and every pair's inliers."""
     view = ModelView.from_reconstruction(rec)
-    inputs = _inputs(turntable.database_path)  # every verified pair, the doppelgangers too
+    inputs = _inputs(turntable.database_path)
     inliers = _all_inliers(turntable.database_path)
     row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
     pairs = [
@@ -936,7 +944,15 @@ def _moved_to_its_twins_place(turntable, rec):
         for c in inputs.candidates
         if c.image_id1 in row and c.image_id2 in row
     ]
-    # The twin transform x -> R x + t of the world, in the model's frame.
+    return view, pairs, inliers
+
+
+def _to_twins_place(turntable, rec, view, rows) -> None:
+    """Move the images ``rows`` of ``view`` to their twin's place (the half turn, in the
+    model's frame); registered there they would observe none of the points they observe at
+    their true place."""
+    from xdg_filter.demo.fold import similarity_from_poses
+
     names = [rec.images[int(i)].name for i in view.image_ids]
     truth = [turntable.images[n] for n in names]
     scale, rotation, shift = similarity_from_poses(
@@ -948,13 +964,11 @@ def _moved_to_its_twins_place(turntable, rec):
     R, t = turntable.copy_rotation, turntable.copy_translation
     R_model = rotation.T @ R @ rotation
     t_model = rotation.T @ (R @ shift + t - shift) / scale
-    moved = next(k for k, n in enumerate(names) if turntable.images[n].copy == "A")
-    pose = view.cam_from_world[moved]
-    twin = pose[:, :3] @ R_model.T
-    view.cam_from_world[moved] = np.hstack([twin, (pose[:, 3] - twin @ t_model)[:, None]])
-    # Registered there, it would observe none of the points it observes at its true place.
-    view.keypoint_point[moved] = np.full_like(view.keypoint_point[moved], -1)
-    return view, moved, pairs, inliers
+    for moved in rows:
+        pose = view.cam_from_world[moved]
+        twin = pose[:, :3] @ R_model.T
+        view.cam_from_world[moved] = np.hstack([twin, (pose[:, 3] - twin @ t_model)[:, None]])
+        view.keypoint_point[moved] = np.full_like(view.keypoint_point[moved], -1)
 
 
 @pytest.mark.slow
@@ -1493,3 +1507,95 @@ def test_the_scorer_threads_reach_the_conflict_and_the_weight_free_scorer():
     for wrong in (0, -2):
         with pytest.raises(ValueError, match="num_threads must be -1"):
             ConflictScorer(num_threads=wrong)
+
+
+def _stretch_moved(turntable, rec, first: int, count: int):
+    """The turntable's correct model with ``count`` photos taken one after the other (from
+    place ``first`` of the capture order) moved to their twin's place, as a fold leaves a
+    stretch at one end of its side; the view's edges and inlier matches of the true pairs,
+    their inlier counts, the capture order and the moved rows."""
+    view, pairs, inliers = _view_and_pairs(turntable, rec)
+    doppelgangers = set(turntable.doppelganger_pair_ids)
+    true_pairs = [x for x in pairs if x[0] not in doppelgangers]
+    order = capture_order(list(view.names))
+    moved = order[first : first + count]
+    _to_twins_place(turntable, rec, view, moved.tolist())
+    edges = np.array([(a, b) for _, a, b in true_pairs], dtype=np.int64)
+    matches = [inliers[pid] for pid, _, _ in true_pairs]
+    counts = np.array([len(m) for m in matches], dtype=np.float64)
+    return view, edges, matches, counts, order, moved, true_pairs
+
+
+def _half(order, start: int, length: int):
+    """A split of the capture order: ``length`` photos from place ``start`` against the rest."""
+    group = np.sort(np.roll(order, -start)[:length])
+    return Split(group, np.setdiff1d(order, group), 0.9, 10, {}, "camera graph", 0.8, 0, 20.0)
+
+
+def test_a_stretch_between_two_strong_breaks_inside_a_side_is_split_from_the_rest_of_it(
+    turntable, turntable_known
+):
+    """Step 4's stretch (``break_inliers``): three photos taken one after the other, moved to
+    their twin's place inside one side of a taken split, break the capture order at both ends
+    (hundreds of true inliers the model carries none of): the stretch is split from the rest of
+    that side, a split step 6 does not check. Off by default; nothing when the stretch is not
+    inside one side (a break on the split's seam), or when no split was taken."""
+    view, edges, matches, counts, order, moved, _ = _stretch_moved(turntable, turntable_known, 5, 3)
+    side = _half(order, 0, 16)  # places 0-15 of the capture order: the stretch (5-7) inside
+    scorer = ConflictScorer(break_inliers=100)
+    (split,) = scorer.break_splits(view, edges, matches, counts, [side])
+    assert sorted(split.group.tolist()) == sorted(moved.tolist())
+    assert sorted(split.other.tolist()) == sorted(set(side.group.tolist()) - set(moved.tolist()))
+    assert split.source == "capture breaks" and split.depth == 1
+    assert ConflictScorer().break_splits(view, edges, matches, counts, [side]) == []  # off
+    assert scorer.break_splits(view, edges, matches, counts, []) == []  # nothing taken
+    seam = _half(order, 6, 16)  # the split's seam between places 5 and 6: inside the stretch
+    assert scorer.break_splits(view, edges, matches, counts, [seam]) == []
+    strict = ConflictScorer(break_inliers=100_000)  # no pair is that strong
+    assert strict.break_splits(view, edges, matches, counts, [side]) == []
+
+
+class _OneSideTaken(ConflictScorer):
+    """The conflict scorer told that the search took ``split`` (the rest of step 4 as usual)."""
+
+    def __init__(self, split, **settings):
+        super().__init__(**settings)
+        self.split = split
+
+    def find_splits(self, view, edges, weight, rows, depth, used, strength=None):
+        return [self.split] if depth == 0 else []
+
+
+@pytest.mark.parametrize("break_inliers", [100, None])
+def test_the_breaks_of_a_stretch_split_stay_where_step_5_removed_them(
+    turntable, turntable_known, break_inliers
+):
+    """Step 5 removes a pair inside a side whose inliers the model contradicts: the two breaks
+    of a misplaced stretch, the strongest true pairs that could bring it back. With the stretch
+    split they lie across it, where the rule of step 5 keeps a pair whose inliers the model did
+    not fuse: both stay (and the JSON says where the split came from); without it both go.
+    (Step 7, which would move each of these images back alone, is off: a fold's stretch is
+    held where it is by its other pairs.)"""
+    view, _, _, _, order, _, true_pairs = _stretch_moved(turntable, turntable_known, 5, 3)
+    inliers = _all_inliers(turntable.database_path)
+    pairs = [(pid, int(view.image_ids[a]), int(view.image_ids[b])) for pid, a, b in true_pairs]
+    scorer = _OneSideTaken(
+        _half(order, 0, 16), break_inliers=break_inliers, verify_splits="all", relocalise_ratio=None
+    )
+    p, details = scorer.score_models([view], pairs, inliers)
+    position = {int(r): k for k, r in enumerate(order.tolist())}
+    breaks = [pid for pid, a, b in true_pairs if {position[a], position[b]} in ({4, 5}, {7, 8})]
+    assert len(breaks) == 2
+    sources = [s["source"] for s in details["splits"]]
+    if break_inliers is None:
+        assert all(p[pid] < 0.8 for pid in breaks) and "capture breaks" not in sources
+    else:
+        assert all(p[pid] >= 0.8 for pid in breaks) and "capture breaks" in sources
+    assert len(details["taken_groups"]) == 1  # step 6 checks the searched split, not the stretch
+
+
+def test_break_settings_out_of_range_are_refused():
+    with pytest.raises(ValueError, match="break_inliers must be >= 1"):
+        ConflictScorer(break_inliers=0)
+    with pytest.raises(ValueError, match="break_share must be in"):
+        ConflictScorer(break_share=1.0)

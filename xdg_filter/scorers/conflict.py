@@ -215,6 +215,18 @@ LEVEL_Z = 12.0  # step 3: standard errors a split's conflict must stand above it
 MIN_ERROR = 1e-3  # a standard error below this (pairs that all agree) counts as this
 
 
+BREAKS = "capture breaks"  # a split's source: a stretch between two breaks (step 4)
+
+
+def deepest_sides(num_images: int, taken: list) -> np.ndarray:
+    """Per image row, a label of the deepest side of the splits ``taken`` it lies on (0: on
+    none; a parent split comes before its children, whose labels overwrite its own)."""
+    side = np.zeros(num_images, dtype=np.int64)
+    for number, split in enumerate(taken):
+        side[split.group], side[split.other] = 2 * number + 1, 2 * number + 2
+    return side
+
+
 @dataclass(frozen=True)
 class Split:
     group: np.ndarray  # image rows of side A (the rest of the searched rows is side B)
@@ -286,6 +298,8 @@ class ConflictScorer:
         max_retries: int = 8,
         level_z: float | None = LEVEL_Z,
         rejoin: bool = True,
+        break_inliers: int | None = None,
+        break_share: float = 0.3,
     ):
         if not 0.0 < min_conflict < 1.0:
             raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
@@ -305,6 +319,10 @@ class ConflictScorer:
             raise ValueError(f"transfer_error must be > 0 (or None), got {transfer_error}")
         if not 0.0 < contradicted_share <= 1.0:
             raise ValueError(f"contradicted_share must be in (0, 1], got {contradicted_share}")
+        if break_inliers is not None and break_inliers < 1:
+            raise ValueError(f"break_inliers must be >= 1 (or None), got {break_inliers}")
+        if not 0.0 < break_share < 1.0:
+            raise ValueError(f"break_share must be in (0, 1), got {break_share}")
         if bound_z is not None and bound_z <= 0:
             raise ValueError(f"bound_z must be > 0 (or None), got {bound_z}")
         if max_view_angle is not None and not 0.0 < max_view_angle <= 180.0:
@@ -327,6 +345,10 @@ class ConflictScorer:
         self.bound_z = bound_z
         self.level_z = level_z
         self.rejoin = rejoin  # steps 5 and 8 cut no group of images off (see step 5)
+        # Step 4's stretch between two capture breaks (session 23, off by default until
+        # measured on the whole table): None, or the fewest inliers of a break.
+        self.break_inliers = break_inliers
+        self.break_share = break_share
         self.contradicted_share = contradicted_share
         self.pair_rule = pair_rule
         self.split_measure = split_measure
@@ -549,8 +571,12 @@ class ConflictScorer:
             taken = self.find_splits(
                 view, edges, weight, np.arange(view.num_images), 0, used, inlier_counts
             )
+            taken += self.break_splits(view, edges, matches, inlier_counts, taken)
             for split in taken:
-                if self.verify_splits == "all" or (self.verify_splits and split.depth == 0):
+                checkable = split.source != BREAKS  # its claim is its breaks, not a conflict
+                if checkable and (
+                    self.verify_splits == "all" or (self.verify_splits and split.depth == 0)
+                ):
                     ids = split_ids(view, split.group, split.other)
                     taken_groups.append((split.measure, *ids, split.conflict))
                 across, values = self.across_scores(view, edges, split, used)
@@ -672,13 +698,55 @@ class ConflictScorer:
                 wrong.append((measure, {**record, "after": round(after, 3)}))
         return wrong
 
+    def break_splits(self, view: ModelView, edges, matches: list, strength, taken) -> list:
+        """Step 4's stretch splits (``break_inliers``; none when it is None or nothing was
+        taken): two photos taken one after the other (capture order) that match by at least
+        ``break_inliers`` inliers but whose inliers the model carries less than ``break_share``
+        of (step 8's transfer) are a *break*. Measured (session 23, every round's model of 20
+        scenes): all 53 such pairs were true pairs, at a fold's seam or at the boundary of a
+        stretch misplaced inside one side of it; no correct model had one. A stretch of the
+        capture order between two breaks inside one side of the taken splits (both breaks'
+        images and the stretch on that side, the stretch shorter than half the model) is
+        split from the rest of its side: its explained pairs across go, the breaks stay (step
+        5's rule), and step 5 no longer sees the breaks as contradicted inside a side."""
+        if self.break_inliers is None or not taken or self.transfer_error is None:
+            return []
+        if view.names is None:
+            return []
+        order = capture_order(list(view.names))
+        position = np.empty(view.num_images, dtype=np.int64)
+        position[order] = np.arange(len(order))
+        step = np.abs(position[edges[:, 0]] - position[edges[:, 1]])
+        strong = np.flatnonzero((step == 1) & (strength >= self.break_inliers))
+        if len(strong) < 2:
+            return []
+        side = deepest_sides(view.num_images, taken)
+        shares = transferred_shares(
+            view, edges[strong], [matches[k] for k in strong], self.transfer_error
+        )
+        breaks = sorted(
+            int(position[edges[k]].min())  # the break lies after this place in the order
+            for k, share in zip(strong.tolist(), shares.tolist(), strict=True)
+            if share < self.break_share and side[edges[k, 0]] == side[edges[k, 1]]
+        )  # (NaN: too few inliers on 3D points to tell, no break)
+        sides = {frozenset(s.group.tolist()) for s in taken}
+        sides |= {frozenset(s.other.tolist()) for s in taken}
+        found = []
+        for first, last in zip(breaks, breaks[1:], strict=False):
+            stretch = order[first + 1 : last + 1]
+            if len(set(side[order[first : last + 2]].tolist())) != 1:
+                continue  # the stretch or a break's images on two sides of a taken split
+            if not 2 <= len(stretch) < view.num_images / 2 or frozenset(stretch.tolist()) in sides:
+                continue
+            rest = np.setdiff1d(np.flatnonzero(side == side[stretch[0]]), stretch)
+            found.append(Split(stretch, rest, 0.0, 0, {}, BREAKS, None, 1, None))
+        return found
+
     def contradicted_within(self, view: ModelView, edges, matches: list, taken: list[Split]):
         """(edge index, p) of the pairs inside one side of every split in ``taken`` whose
         transferred share (step 8) is below ``contradicted_share``: p is that share.
         ``matches``: each edge's inlier matches."""
-        side = np.zeros(view.num_images, dtype=np.int64)  # the deepest taken side of each image
-        for number, split in enumerate(taken):  # a parent split comes before its children
-            side[split.group], side[split.other] = 2 * number + 1, 2 * number + 2
+        side = deepest_sides(view.num_images, taken)
         within = np.flatnonzero(side[edges[:, 0]] == side[edges[:, 1]])
         if len(within) == 0:
             return []
@@ -1046,6 +1114,7 @@ def looked_at(details: dict, num_pairs: int) -> str:
     rounds = details["rounds"]
     cut = sum(len(r["splits"]) for r in rounds)
     by_order = sum(s.get("source") == "capture order" for r in rounds for s in r["splits"])
+    by_breaks = sum(s.get("source") == BREAKS for r in rounds for s in r["splits"])
     moved = sum(len(r.get("misplaced_images", [])) for r in rounds)
     back = sum(r.get("restored", 0) for r in rounds)
     inside = sum(r.get("contradicted_inside", 0) for r in rounds)
@@ -1056,6 +1125,12 @@ def looked_at(details: dict, num_pairs: int) -> str:
         f"pairs, kept {details['pairs_not_judged_kept']} it could not judge (an image not "
         f"registered, or the two in different models); {cut} split(s) cut"
         + (f", {by_order} of them along the capture order of the names" if by_order else "")
+        + (
+            f", {by_breaks} of them a stretch of the capture order between two strong pairs"
+            " the model contradicts"
+            if by_breaks
+            else ""
+        )
         + (f" ({inside} pair(s) inside their sides contradicted)" if inside else "")
         + (
             f"; {len(refuted)} split(s) refuted by the mapping after them and undone"
