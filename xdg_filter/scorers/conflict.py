@@ -263,7 +263,9 @@ class ConflictScorer:
     off: ``rejoin``, True); ``pair_rule`` ("used";
     "conflict" is the measured alternative); ``max_view_angle`` (None; step 3's measured
     alternative); ``verify_splits`` ("top": the whole models' splits; "all" or None) and
-    ``max_retries`` (8; step 6's check of a round's splits against the next mapping).
+    ``max_retries`` (8; step 6's check of a round's splits against the next mapping);
+    ``break_inliers`` (None: off) and ``break_share`` (0.3): step 4's stretch between two
+    capture breaks (:meth:`break_splits`, session 23, off until measured on the whole table).
     ``num_threads`` is pycolmap's for the mappings: 1 (the default) gives the same scores on
     every run; pycolmap's multi-threaded mapper does not (-1: all cores).
     """
