@@ -711,9 +711,8 @@ class ConflictScorer:
         images and the stretch on that side, the stretch shorter than half the model) is
         split from the rest of its side: its explained pairs across go, the breaks stay (step
         5's rule), and step 5 no longer sees the breaks as contradicted inside a side."""
-        if self.break_inliers is None or not taken or self.transfer_error is None:
-            return []
-        if view.names is None:
+        off = self.break_inliers is None or self.transfer_error is None
+        if off or not taken or view.names is None:
             return []
         order = capture_order(list(view.names))
         position = np.empty(view.num_images, dtype=np.int64)
