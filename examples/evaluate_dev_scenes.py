@@ -4,6 +4,7 @@
     python examples/evaluate_dev_scenes.py --scene turntable --seed 0 --seed 1
     python examples/evaluate_dev_scenes.py --sensitivity          # the conflict scorer's table
     python examples/evaluate_dev_scenes.py --scene duplicates --leave-out duplicates_18.png ...
+    python examples/evaluate_dev_scenes.py --scene duplicates --conflict-setting break_inliers=100
 
 Each scene (``xdg_filter.demo``: the street and the tabletop kinds) is rendered, matched and
 labelled once and cached under ``--cache`` (default ``~/.cache/xdg-filter/dev-scenes``). Then
@@ -33,8 +34,10 @@ degrees), printing the verdict of each cell.
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import fcntl
+import inspect
 import os
 import pickle
 import shutil
@@ -252,14 +255,14 @@ def scene_rows(demo: DemoScene, workdir: Path, scorers=None) -> list[dict]:
     return rows
 
 
-def sensitivity_row(demo: DemoScene, workdir: Path) -> dict:
+def sensitivity_row(demo: DemoScene, workdir: Path, base: dict | None = None) -> dict:
     candidates, inliers = candidates_of(demo)
     pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in candidates]
     first = first_reconstruction(demo.database_path, demo.image_path)  # the same in every cell
     row = {}
     for name, (default, *changed) in SENSITIVITY.items():
         for value in [default, *changed] if name == "min_conflict" else changed:
-            settings = {} if value == default else {name: value}
+            settings = dict(base or {}) | ({} if value == default else {name: value})
             scorer = ConflictScorer(**settings)
             p, _ = scorer.score_rounds(demo.database_path, demo.image_path, pairs, inliers, first)
             number = isinstance(value, int | float) and not isinstance(value, bool)
@@ -301,6 +304,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--patches", type=int, default=1, help="the symmetric kind's unique patches (1 to 40)"
     )
+    parser.add_argument(
+        "--conflict-setting",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a conflict scorer setting other than its default, e.g. break_inliers=100 "
+        "(repeatable; with --sensitivity, the base of every cell)",
+    )
     args = parser.parse_args(argv)
     if args.views is not None and not 4 <= args.views <= 400:
         parser.error("--views: from 4 to 400")
@@ -312,6 +323,19 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--patches: from 1 to 40")
     if args.patches != 1 and "symmetric" not in (args.scene or KINDS):
         parser.error("--patches: only the symmetric kind carries patches (add --scene symmetric)")
+    settings = {}
+    for text in args.conflict_setting:
+        name, _, value = text.partition("=")
+        if name not in inspect.signature(ConflictScorer).parameters or not value:
+            parser.error(f"--conflict-setting {text!r}: NAME=VALUE of a ConflictScorer setting")
+        try:
+            settings[name] = ast.literal_eval(value)  # 100, 0.3, None, True, "all"
+        except (ValueError, SyntaxError):
+            settings[name] = value
+    try:
+        ConflictScorer(**settings)
+    except (TypeError, ValueError) as err:
+        parser.error(f"--conflict-setting: {err}")
     variant = Variant(args.views, args.image_scale, args.context_contrast, args.patches)
     pycolmap.logging.minloglevel = 2
     rows = []
@@ -324,9 +348,10 @@ def main(argv: list[str] | None = None) -> int:
                     demo = leave_out(demo, args.leave_out, Path(scratch))
                     label["scene"] += f" without {len(args.leave_out)} image(s)"
                 if args.sensitivity:
-                    rows.append({**label, **sensitivity_row(demo, Path(scratch))})
+                    rows.append({**label, **sensitivity_row(demo, Path(scratch), settings)})
                 else:
-                    scorers = (ConflictScorer(),) if args.conflict_only else None
+                    conflict = ConflictScorer(**settings)
+                    scorers = (conflict,) if args.conflict_only else (GeometricScorer(), conflict)
                     rows += [{**label, **row} for row in scene_rows(demo, Path(scratch), scorers)]
                 print(f"{kind} {seed}: {rows[-1]}", file=sys.stderr, flush=True)
     print_table(rows)
