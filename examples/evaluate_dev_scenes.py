@@ -246,23 +246,23 @@ def removed_by(p_match: dict[int, float]) -> list[int]:
     return sorted(pid for pid, p in p_match.items() if p < THRESHOLD)
 
 
-def scene_rows(demo: DemoScene, workdir: Path, scorers=None) -> list[dict]:
+def scene_rows(demo: DemoScene, workdir: Path, scorers) -> list[dict]:
     candidates, _ = candidates_of(demo)
     rows = [{"run": "unfiltered", **judge(demo, [], workdir)}]
-    for scorer in scorers or (GeometricScorer(), ConflictScorer()):
+    for scorer in scorers:
         scores = scorer.score(ScoringInputs(candidates, demo.database_path, demo.image_path))
         rows.append({"run": scorer.name, **judge(demo, removed_by(scores.p_match), workdir)})
     return rows
 
 
-def sensitivity_row(demo: DemoScene, workdir: Path, base: dict | None = None) -> dict:
+def sensitivity_row(demo: DemoScene, workdir: Path, base: dict) -> dict:
     candidates, inliers = candidates_of(demo)
     pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in candidates]
     first = first_reconstruction(demo.database_path, demo.image_path)  # the same in every cell
     row = {}
     for name, (default, *changed) in SENSITIVITY.items():
         for value in [default, *changed] if name == "min_conflict" else changed:
-            settings = dict(base or {}) | ({} if value == default else {name: value})
+            settings = base | ({} if value == default else {name: value})
             scorer = ConflictScorer(**settings)
             p, _ = scorer.score_rounds(demo.database_path, demo.image_path, pairs, inliers, first)
             number = isinstance(value, int | float) and not isinstance(value, bool)
