@@ -515,20 +515,16 @@ def test_names_of_5000_characters_leave_the_summary_one_screen_and_the_json_whol
     assert all(len(pair["image1"]) > 5_000 for pair in report["removed"])
 
 
-def test_an_error_that_quotes_a_name_of_5000_characters_is_cut_short(synthetic, tmp_path):
+def test_an_error_that_quotes_a_name_of_5000_characters_is_cut_short(
+    synthetic, tmp_path, small_weights
+):
     """An error message quotes a path whole unless a run of characters passes 1,000 (a name
     of 5,000 characters in "image not found: ..."): cut to its start and end, exit code kept."""
-    pytest.importorskip("torch")
-    import torch
-    from helpers.random_models import random_xdg
-
-    weights = tmp_path / "small.pth"
-    torch.save(random_xdg(0).state_dict(), weights)
     _lengthen_names(synthetic.database)
     images = tmp_path / "images"
     images.mkdir()
     result = xdg(synthetic.database, "--images", images, "--scorer", "xdg", "--weights",
-                 weights, "--resolution", 56, "--no-score-cache")  # fmt: skip
+                 small_weights, "--resolution", 56, "--no-score-cache")  # fmt: skip
     assert result.exit_code == ExitCode.IMAGES
     (line,) = [line for line in result.stderr.splitlines() if "error:" in line]
     assert "image not found" in line and "characters)" in line and len(line) < 1500
