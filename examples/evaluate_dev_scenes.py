@@ -89,6 +89,10 @@ SENSITIVITY = {
     "rejoin": (True, False),
     "max_view_angle": (None, 40.0),
     "verify_splits": ("top", "all", None),
+    # Step 4's stretch between two capture breaks: off by default; with it on (a base of
+    # --conflict-setting break_inliers=100), its two settings at -/+50 %.
+    "break_inliers": (None, 50, 150),
+    "break_share": (0.3, 0.15, 0.45),
 }
 
 
@@ -129,6 +133,25 @@ class Variant:
         if self.unique_patches != 1 and kind == "symmetric":
             changes["unique_patches"] = self.unique_patches
         return dataclasses.replace(base, **changes)
+
+
+def conflict_settings(parser: argparse.ArgumentParser, texts: list[str]) -> dict:
+    """``--conflict-setting NAME=VALUE`` texts as ConflictScorer keywords, checked by building
+    one (a parser error, exit 2, names what is wrong)."""
+    settings = {}
+    for text in texts:
+        name, _, value = text.partition("=")
+        if name not in inspect.signature(ConflictScorer).parameters or not value:
+            parser.error(f"--conflict-setting {text!r}: NAME=VALUE of a ConflictScorer setting")
+        try:
+            settings[name] = ast.literal_eval(value)  # 100, 0.3, None, True, "all"
+        except (ValueError, SyntaxError):
+            settings[name] = value
+    try:
+        ConflictScorer(**settings)
+    except (TypeError, ValueError) as err:
+        parser.error(f"--conflict-setting: {err}")
+    return settings
 
 
 def cached_scene(cache: Path, kind: str, seed: int, variant: Variant = Variant()) -> DemoScene:
@@ -255,20 +278,26 @@ def scene_rows(demo: DemoScene, workdir: Path, scorers) -> list[dict]:
     return rows
 
 
-def sensitivity_row(demo: DemoScene, workdir: Path, base: dict) -> dict:
+def sensitivity_row(demo: DemoScene, workdir: Path, base: dict, vary=None) -> dict:
+    """The verdict at ``base`` and with each setting of SENSITIVITY changed (only those named in
+    ``vary`` when it is given), one at a time."""
     candidates, inliers = candidates_of(demo)
     pairs = [(c.pair_id, c.image_id1, c.image_id2) for c in candidates]
     first = first_reconstruction(demo.database_path, demo.image_path)  # the same in every cell
-    row = {}
-    for name, (default, *changed) in SENSITIVITY.items():
-        for value in [default, *changed] if name == "min_conflict" else changed:
-            settings = base | ({} if value == default else {name: value})
-            scorer = ConflictScorer(**settings)
-            p, _ = scorer.score_rounds(demo.database_path, demo.image_path, pairs, inliers, first)
+
+    def verdict(settings: dict) -> str:
+        scorer = ConflictScorer(**settings)
+        p, _ = scorer.score_rounds(demo.database_path, demo.image_path, pairs, inliers, first)
+        return judge(demo, removed_by(p), workdir)["verdict"]
+
+    row = {"default": verdict(base)}
+    for name, (_, *changed) in SENSITIVITY.items():
+        if vary and name not in vary:
+            continue
+        for value in changed:
             number = isinstance(value, int | float) and not isinstance(value, bool)
             shown = f"{value:g}" if number else str(value)  # True, "all", None as they are
-            key = "default" if value == default else f"{name}={shown}"
-            row[key] = judge(demo, removed_by(p), workdir)["verdict"]
+            row[f"{name}={shown}"] = verdict(base | {name: value})
     return row
 
 
@@ -312,7 +341,17 @@ def main(argv: list[str] | None = None) -> int:
         help="a conflict scorer setting other than its default, e.g. break_inliers=100 "
         "(repeatable; with --sensitivity, the base of every cell)",
     )
+    parser.add_argument(
+        "--vary",
+        action="append",
+        choices=list(SENSITIVITY),
+        metavar="NAME",
+        help="with --sensitivity: only this setting's cells besides the default (repeatable; "
+        "default: every setting)",
+    )
     args = parser.parse_args(argv)
+    if args.vary and not args.sensitivity:
+        parser.error("--vary: only with --sensitivity")
     if args.views is not None and not 4 <= args.views <= 400:
         parser.error("--views: from 4 to 400")
     if not 0.25 <= args.image_scale <= 4:
@@ -323,19 +362,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--patches: from 1 to 40")
     if args.patches != 1 and "symmetric" not in (args.scene or KINDS):
         parser.error("--patches: only the symmetric kind carries patches (add --scene symmetric)")
-    settings = {}
-    for text in args.conflict_setting:
-        name, _, value = text.partition("=")
-        if name not in inspect.signature(ConflictScorer).parameters or not value:
-            parser.error(f"--conflict-setting {text!r}: NAME=VALUE of a ConflictScorer setting")
-        try:
-            settings[name] = ast.literal_eval(value)  # 100, 0.3, None, True, "all"
-        except (ValueError, SyntaxError):
-            settings[name] = value
-    try:
-        ConflictScorer(**settings)
-    except (TypeError, ValueError) as err:
-        parser.error(f"--conflict-setting: {err}")
+    settings = conflict_settings(parser, args.conflict_setting)
     variant = Variant(args.views, args.image_scale, args.context_contrast, args.patches)
     pycolmap.logging.minloglevel = 2
     rows = []
@@ -348,7 +375,9 @@ def main(argv: list[str] | None = None) -> int:
                     demo = leave_out(demo, args.leave_out, Path(scratch))
                     label["scene"] += f" without {len(args.leave_out)} image(s)"
                 if args.sensitivity:
-                    rows.append({**label, **sensitivity_row(demo, Path(scratch), settings)})
+                    rows.append(
+                        {**label, **sensitivity_row(demo, Path(scratch), settings, args.vary)}
+                    )
                 else:
                     conflict = ConflictScorer(**settings)
                     scorers = (conflict,) if args.conflict_only else (GeometricScorer(), conflict)

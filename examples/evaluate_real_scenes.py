@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+from evaluate_dev_scenes import conflict_settings  # this folder's script
 
 from xdg_filter.colmap.mapping import copy_database, run_mapping
 from xdg_filter.evaluate.poses import evaluate_reconstructions, read_models
@@ -133,7 +134,9 @@ def evaluate_scene(
     workdir: Path,
     threshold: float | None,
     scorers: tuple[str, ...] = ("geometric",),
+    conflict: dict | None = None,
 ) -> list:
+    """``conflict``: the conflict scorer's settings other than its defaults."""
     from xdg_filter.scorers import ScorerOptions, make_scorer
 
     rows = []
@@ -157,7 +160,13 @@ def evaluate_scene(
             seed=0,
             **({} if threshold is None else {"threshold": threshold}),
         )
-        report = run(options, make_scorer(name, ScorerOptions()))
+        if name == "conflict" and conflict:
+            from xdg_filter.scorers.conflict import ConflictScorer
+
+            scorer = ConflictScorer(num_threads=1, **conflict)
+        else:
+            scorer = make_scorer(name, ScorerOptions())
+        report = run(options, scorer)
         rows.append(summarise(name, options.map_output, scene, len(report.removed)))
     return rows
 
@@ -185,7 +194,16 @@ def main(argv: list[str] | None = None) -> int:
         dest="scorers",
         help="scorer to compare (repeatable; default: geometric and conflict)",
     )
+    parser.add_argument(
+        "--conflict-setting",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a conflict scorer setting other than its default, e.g. break_inliers=100 "
+        "(repeatable)",
+    )
     args = parser.parse_args(argv)
+    conflict = conflict_settings(parser, args.conflict_setting)
     pycolmap.logging.minloglevel = 2
     for scene in args.scenes:
         if not (scene / "images").is_dir():
@@ -203,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
                 workdir,
                 args.threshold,
                 tuple(args.scorers or ("geometric", "conflict")),
+                conflict,
             )
             print_table(scene.name, rows)
         finally:
