@@ -9,7 +9,7 @@ import sqlite3
 import pytest
 from colmap.test_database import hold_write_lock
 from helpers.clirun import xdg, xdg_json, xdg_process
-from helpers.synthetic import file_hash, known_answer_scores, row_hashes
+from helpers.synthetic import file_hash, known_answer_scores, lengthen_names, row_hashes
 
 from xdg_filter.errors import ExitCode
 
@@ -492,19 +492,10 @@ def test_the_readme_python_example_runs(synthetic, tmp_path, monkeypatch):
     assert (tmp_path / "db.db.xdg-undo.sqlite").exists()
 
 
-def _lengthen_names(database, length=5_000):
-    """Every image's name made ``length`` characters longer (kept unique, its end kept)."""
-    with sqlite3.connect(database) as db:
-        for image_id, name in db.execute("SELECT image_id, name FROM images").fetchall():
-            new = f"{image_id}{'7' * length}_{name}"
-            db.execute("UPDATE images SET name = ? WHERE image_id = ?", (new, image_id))
-    db.close()
-
-
 def test_names_of_5000_characters_leave_the_summary_one_screen_and_the_json_whole(synthetic):
     """The summary echoed each removed pair's names whole: 41 kB of stderr for five pairs.
     Each name is now cut to its start and end with its length; the JSON keeps every name."""
-    _lengthen_names(synthetic.database)
+    lengthen_names(synthetic.database)
     result = xdg(synthetic.database, "--scorer", "geometric", "--dry-run")
     assert result.exit_code == 0, result.stderr
     assert len(result.stderr) < 4000
@@ -520,7 +511,7 @@ def test_an_error_that_quotes_a_name_of_5000_characters_is_cut_short(
 ):
     """An error message quotes a path whole unless a run of characters passes 1,000 (a name
     of 5,000 characters in "image not found: ..."): cut to its start and end, exit code kept."""
-    _lengthen_names(synthetic.database)
+    lengthen_names(synthetic.database)
     images = tmp_path / "images"
     images.mkdir()
     result = xdg(synthetic.database, "--images", images, "--scorer", "xdg", "--weights",

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
-from helpers.synthetic import build_synthetic_doppelgangers, known_answer_scores
+from helpers.synthetic import build_synthetic_doppelgangers, known_answer_scores, lengthen_names
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -199,14 +199,12 @@ def test_rows_pycolmap_maps_but_that_are_odd_are_scored_by_the_conflict_scorer(b
     run), the first said in a warning."""
     space = Workspace(base)
     try:
-        with sqlite3.connect(space.database) as db:
-            if case == "camera smaller than its images":
+        if case == "camera smaller than its images":
+            with sqlite3.connect(space.database) as db:
                 db.execute("UPDATE cameras SET width = width / 2, height = height / 2")
-            else:
-                for image_id, name in db.execute("SELECT image_id, name FROM images").fetchall():
-                    new = f"{image_id}\u2460{'7' * 4400}_{name}"
-                    db.execute("UPDATE images SET name = ? WHERE image_id = ?", (new, image_id))
-        db.close()
+            db.close()
+        else:
+            lengthen_names(space.database, 4400, mark="\u2460")
         before = space.snapshot()
         code, stderr = run_cli(space.database, "--scorer", "conflict", "--dry-run")
         assert code == 0, stderr

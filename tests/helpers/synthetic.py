@@ -9,6 +9,7 @@ two scenes into one model. Neutralising the injected pairs gives two models agai
 from __future__ import annotations
 
 import hashlib
+import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,3 +121,13 @@ def known_answer_scores(scene: SyntheticDoppelgangers, path: Path, dop: float = 
     reader.close()
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path
+
+
+def lengthen_names(database: Path, length: int = 5_000, mark: str = "") -> None:
+    """Every image's name made longer by ``mark`` and ``length`` digits after its image id
+    (kept unique, its end kept)."""
+    with sqlite3.connect(database) as db:
+        for image_id, name in db.execute("SELECT image_id, name FROM images").fetchall():
+            new = f"{image_id}{mark}{'7' * length}_{name}"
+            db.execute("UPDATE images SET name = ? WHERE image_id = ?", (new, image_id))
+    db.close()
