@@ -109,11 +109,13 @@ SEARCHES = {
     "without the bound": {"bound_z": None, "min_conflict": 0.6},
     # Session 20's test (the bound alone at 0.5), without session 21's standing (level_z).
     "without the standing": {"level_z": None, "min_conflict": 0.5},
+    # Session 24's default without session 23's stretch between two capture breaks.
+    "without the stretch rule": {"break_inliers": None},
 }
 
 
 def measure(num_images: int, num_pairs: int, search: str) -> dict:
-    from xdg_filter.scorers.conflict import ConflictScorer
+    from xdg_filter.scorers.conflict import ConflictScorer, Split, pairs_inside
 
     start = time.perf_counter()
     view, pairs, inliers = synthetic_view(num_images, num_pairs)
@@ -138,6 +140,19 @@ def measure(num_images: int, num_pairs: int, search: str) -> dict:
     check = time.perf_counter()
     scorer.refuted_splits([view], pairs, inliers, [alternate])
     check_alternate = time.perf_counter() - check
+    # Step 4's stretch between two capture breaks (break_inliers) is looked for only once a
+    # split is taken: here the walk's halves as one taken split. Every consecutive pair is
+    # strong and carried by the model (no break): the look is the name sort and one transfer of
+    # the consecutive pairs, what a taken split costs it at this size.
+    inside = pairs_inside(view, pairs)
+    edges = np.array([(x[1], x[2]) for x in inside], dtype=np.int64)
+    matches = [inliers[x[0]] for x in inside]
+    strength = np.array([len(m) for m in matches], dtype=np.float64)
+    half = np.arange(num_images // 2)
+    taken = [Split(half, np.arange(num_images // 2, num_images), 0.9, 1, {}, "bench", 0.9, 0, 20)]
+    look = time.perf_counter()
+    stretches = scorer.break_splits(view, edges, matches, strength, taken)
+    look = time.perf_counter() - look
     return {
         "search": search,
         "images": num_images,
@@ -147,10 +162,12 @@ def measure(num_images: int, num_pairs: int, search: str) -> dict:
         "score s": round(seconds, 1),
         "of it step 8 s": round(step8, 1),
         "step 6 check s (halves / alternate)": f"{check_halves:.1f} / {check_alternate:.1f}",
+        "step 4 stretch look s (halves taken)": round(look, 2),
         "peak GiB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
         "splits taken": len(details["splits"]),
         "kept": sum(v == 1.0 for v in p.values()),
         "contradicted": sum(v < scorer.contradicted_share for v in contradicted.values()),
+        "stretches": len(stretches),
     }
 
 

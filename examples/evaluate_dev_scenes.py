@@ -4,7 +4,8 @@
     python examples/evaluate_dev_scenes.py --scene turntable --seed 0 --seed 1
     python examples/evaluate_dev_scenes.py --sensitivity          # the conflict scorer's table
     python examples/evaluate_dev_scenes.py --scene duplicates --leave-out duplicates_18.png ...
-    python examples/evaluate_dev_scenes.py --scene duplicates --conflict-setting break_inliers=100
+    python examples/evaluate_dev_scenes.py --scene duplicates --conflict-setting break_inliers=None
+    python examples/evaluate_dev_scenes.py --scene duplicates --seed 12 --sensitivity --vary cell
 
 Each scene (``xdg_filter.demo``: the street and the tabletop kinds) is rendered, matched and
 labelled once and cached under ``--cache`` (default ``~/.cache/xdg-filter/dev-scenes``). Then
@@ -28,7 +29,9 @@ if never photographed; the cache is untouched): what a scene is without its hard
 ``--sensitivity`` maps the conflict scorer's first reconstruction once per scene and then
 scores it with every setting at its default and at -50 % / +50 % (one setting changed at a
 time; ``keep_across``, a rule, off; ``max_view_angle``, a rule off by default, on at 40
-degrees), printing the verdict of each cell.
+degrees; ``break_inliers`` 50 / 150 and off), printing the verdict of each cell;
+``--conflict-setting NAME=VALUE`` changes the base of every cell, ``--vary NAME`` measures only
+that setting's cells besides the default.
 """
 
 from __future__ import annotations
@@ -89,9 +92,9 @@ SENSITIVITY = {
     "rejoin": (True, False),
     "max_view_angle": (None, 40.0),
     "verify_splits": ("top", "all", None),
-    # Step 4's stretch between two capture breaks: off by default; with it on (a base of
-    # --conflict-setting break_inliers=100), its two settings at -/+50 %.
-    "break_inliers": (None, 50, 150),
+    # Step 4's stretch between two capture breaks (session 23, on since session 24): its two
+    # settings at -/+50 %, and the rule off.
+    "break_inliers": (100, 50, 150, None),
     "break_share": (0.3, 0.15, 0.45),
 }
 
@@ -338,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="NAME=VALUE",
-        help="a conflict scorer setting other than its default, e.g. break_inliers=100 "
+        help="a conflict scorer setting other than its default, e.g. break_inliers=None "
         "(repeatable; with --sensitivity, the base of every cell)",
     )
     parser.add_argument(

@@ -199,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="NAME=VALUE",
-        help="a conflict scorer setting other than its default, e.g. break_inliers=100 "
+        help="a conflict scorer setting other than its default, e.g. break_inliers=None "
         "(repeatable)",
     )
     args = parser.parse_args(argv)

@@ -1538,16 +1538,18 @@ def test_a_stretch_between_two_strong_breaks_inside_a_side_is_split_from_the_res
     """Step 4's stretch (``break_inliers``): three photos taken one after the other, moved to
     their twin's place inside one side of a taken split, break the capture order at both ends
     (hundreds of true inliers the model carries none of): the stretch is split from the rest of
-    that side, a split step 6 does not check. Off by default; nothing when the stretch is not
-    inside one side (a break on the split's seam), or when no split was taken."""
+    that side, a split step 6 does not check. Nothing when the rule is off, when the stretch is
+    not inside one side (a break on the split's seam), or when no split was taken."""
     view, edges, matches, counts, order, moved, _ = _stretch_moved(turntable, turntable_known, 5, 3)
     side = _half(order, 0, 16)  # places 0-15 of the capture order: the stretch (5-7) inside
-    scorer = ConflictScorer(break_inliers=100)
+    scorer = ConflictScorer()  # break_inliers 100, the default
+    assert scorer.break_inliers == 100
     (split,) = scorer.break_splits(view, edges, matches, counts, [side])
     assert sorted(split.group.tolist()) == sorted(moved.tolist())
     assert sorted(split.other.tolist()) == sorted(set(side.group.tolist()) - set(moved.tolist()))
     assert split.source == "capture breaks" and split.depth == 1
-    assert ConflictScorer().break_splits(view, edges, matches, counts, [side]) == []  # off
+    off = ConflictScorer(break_inliers=None)
+    assert off.break_splits(view, edges, matches, counts, [side]) == []
     assert scorer.break_splits(view, edges, matches, counts, []) == []  # nothing taken
     seam = _half(order, 6, 16)  # the split's seam between places 5 and 6: inside the stretch
     assert scorer.break_splits(view, edges, matches, counts, [seam]) == []

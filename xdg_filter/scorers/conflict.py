@@ -95,6 +95,16 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    split at 0.721 across which all 27 pairs were used, and came out in three models). Such a
    candidate is passed over. The price: a fold whose two groups share no true pair at all is
    left as it is (no mapping could join them correctly either).
+   **A stretch between two capture breaks** (``break_inliers``, 100; session 23, the
+   default since session 24; :meth:`ConflictScorer.break_splits`): a fold of duplicated
+   objects can leave a few photos taken one after the other on the wrong copy *inside* one
+   side of the split the search took, where no cut of that side stands ``level_z`` above its
+   level. Two photos taken one after the other that match by ``break_inliers`` inliers or more
+   but whose inliers the model carries less than ``break_share`` (0.3) of are a *break*
+   (measured, every round's model of 20 scenes: all 53 such pairs true, at a seam or at the
+   end of such a stretch; none in a correct model). A capture-order stretch between two
+   breaks, all on one side, shorter than half the model, is split from the rest of that side
+   (step 6 does not check it: it has no conflict of its own).
 5. **p(match)**: a candidate pair across a taken split gets ``p = 1 - u``, ``u`` the share of
    its inliers that the folded model fused into one 3D point (a pair the fold used). A pair
    across the split that the model did not use (a true pair at the seam of the fold, whose
@@ -212,6 +222,7 @@ from xdg_filter.scorers.splits import (
 
 KEEP_THRESHOLD = 0.8  # the pipeline's default tau: a round sets aside what it would remove
 LEVEL_Z = 12.0  # step 3: standard errors a split's conflict must stand above its search's level
+BREAK_INLIERS = 100  # step 4: inliers of two photos taken one after the other that make a break
 MIN_ERROR = 1e-3  # a standard error below this (pairs that all agree) counts as this
 
 
@@ -234,7 +245,7 @@ class Split:
     conflict: float
     num_pairs: int
     pair_conflicts: dict  # edge index -> conflict of that pair under this split
-    source: str = "camera graph"  # or "capture order" (step 2's sequence candidates)
+    source: str = "camera graph"  # "capture order" (step 2), or BREAKS (step 4's stretch)
     bound: float | None = None  # the conflict's lower bound over its pairs (``bound_z``)
     depth: int = 0  # 0: a split of a whole model; 1: of one side of such a split; ...
     # How many standard errors (over its pairs) the conflict stands above the level of the
@@ -264,8 +275,8 @@ class ConflictScorer:
     "conflict" is the measured alternative); ``max_view_angle`` (None; step 3's measured
     alternative); ``verify_splits`` ("top": the whole models' splits; "all" or None) and
     ``max_retries`` (8; step 6's check of a round's splits against the next mapping);
-    ``break_inliers`` (None: off) and ``break_share`` (0.3): step 4's stretch between two
-    capture breaks (:meth:`break_splits`, session 23, off until measured on the whole table).
+    ``break_inliers`` (100; None: off) and ``break_share`` (0.3): step 4's stretch between two
+    capture breaks (:meth:`break_splits`, session 23; the default since session 24).
     ``num_threads`` is pycolmap's for the mappings: 1 (the default) gives the same scores on
     every run; pycolmap's multi-threaded mapper does not (-1: all cores).
     """
@@ -300,7 +311,7 @@ class ConflictScorer:
         max_retries: int = 8,
         level_z: float | None = LEVEL_Z,
         rejoin: bool = True,
-        break_inliers: int | None = None,
+        break_inliers: int | None = BREAK_INLIERS,
         break_share: float = 0.3,
     ):
         if not 0.0 < min_conflict < 1.0:
@@ -347,8 +358,8 @@ class ConflictScorer:
         self.bound_z = bound_z
         self.level_z = level_z
         self.rejoin = rejoin  # steps 5 and 8 cut no group of images off (see step 5)
-        # Step 4's stretch between two capture breaks (session 23, off by default until
-        # measured on the whole table): None, or the fewest inliers of a break.
+        # Step 4's stretch between two capture breaks (session 23; on since session 24):
+        # None (off), or the fewest inliers of a break.
         self.break_inliers = break_inliers
         self.break_share = break_share
         self.contradicted_share = contradicted_share
