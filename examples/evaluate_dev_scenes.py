@@ -138,6 +138,18 @@ class Variant:
         return dataclasses.replace(base, **changes)
 
 
+def add_conflict_setting(parser: argparse.ArgumentParser, more: str = "") -> None:
+    """The ``--conflict-setting NAME=VALUE`` option (read with :func:`conflict_settings`)."""
+    parser.add_argument(
+        "--conflict-setting",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a conflict scorer setting other than its default, e.g. break_inliers=None "
+        f"(repeatable{more})",
+    )
+
+
 def conflict_settings(parser: argparse.ArgumentParser, texts: list[str]) -> dict:
     """``--conflict-setting NAME=VALUE`` texts as ConflictScorer keywords, checked by building
     one (a parser error, exit 2, names what is wrong)."""
@@ -336,14 +348,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--patches", type=int, default=1, help="the symmetric kind's unique patches (1 to 40)"
     )
-    parser.add_argument(
-        "--conflict-setting",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="a conflict scorer setting other than its default, e.g. break_inliers=None "
-        "(repeatable; with --sensitivity, the base of every cell)",
-    )
+    add_conflict_setting(parser, "; with --sensitivity, the base of every cell")
     parser.add_argument(
         "--vary",
         action="append",

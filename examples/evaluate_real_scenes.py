@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
-from evaluate_dev_scenes import conflict_settings  # this folder's script
+from evaluate_dev_scenes import add_conflict_setting, conflict_settings  # this folder's
 
 from xdg_filter.colmap.mapping import copy_database, run_mapping
 from xdg_filter.evaluate.poses import evaluate_reconstructions, read_models
@@ -194,14 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         dest="scorers",
         help="scorer to compare (repeatable; default: geometric and conflict)",
     )
-    parser.add_argument(
-        "--conflict-setting",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="a conflict scorer setting other than its default, e.g. break_inliers=None "
-        "(repeatable)",
-    )
+    add_conflict_setting(parser)
     args = parser.parse_args(argv)
     conflict = conflict_settings(parser, args.conflict_setting)
     pycolmap.logging.minloglevel = 2
