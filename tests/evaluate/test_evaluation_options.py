@@ -1,0 +1,73 @@
+"""The options of the two evaluation programs (examples/evaluate_dev_scenes.py and
+examples/evaluate_real_scenes.py) that change the conflict scorer's settings: a setting that is
+not one, has no value or is out of range, and ``--vary`` without ``--sensitivity``, are usage
+errors (exit 2) before any scene is rendered, matched or mapped."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+from helpers.examples import load_example
+
+
+@pytest.fixture(scope="module")
+def dev():
+    return load_example("evaluate_dev_scenes")
+
+
+@pytest.fixture(scope="module")
+def real():
+    return load_example("evaluate_real_scenes")
+
+
+def test_conflict_settings_are_read_as_python_literals_or_words(dev):
+    parser = argparse.ArgumentParser()
+    texts = ["break_inliers=None", "break_share=0.2", "max_rounds=3", "verify_splits=all"]
+    assert dev.conflict_settings(parser, texts) == {
+        "break_inliers": None,
+        "break_share": 0.2,
+        "max_rounds": 3,
+        "verify_splits": "all",
+    }
+    assert dev.conflict_settings(parser, []) == {}
+
+
+WRONG_SETTINGS = [
+    ("no_such_setting=1", "NAME=VALUE of a ConflictScorer setting"),
+    ("break_share=", "NAME=VALUE of a ConflictScorer setting"),
+    ("break_share", "NAME=VALUE of a ConflictScorer setting"),
+    ("break_share=2", "break_share must be in (0, 1)"),
+    ("break_inliers=0", "break_inliers must be >= 1"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), WRONG_SETTINGS)
+def test_a_wrong_conflict_setting_is_a_usage_error_before_any_scene(
+    dev, real, tmp_path, capsys, text, message
+):
+    cache = tmp_path / "cache"
+    with pytest.raises(SystemExit) as stop:
+        dev.main(["--scene", "street", "--seed", "0", "--cache", str(cache), "--conflict-setting",
+                  text])  # fmt: skip
+    assert stop.value.code == 2 and message in capsys.readouterr().err
+    scene = tmp_path / "scene"
+    (scene / "images").mkdir(parents=True)
+    with pytest.raises(SystemExit) as stop:
+        real.main([str(scene), "--cache", str(cache), "--conflict-setting", text])
+    assert stop.value.code == 2 and message in capsys.readouterr().err
+    assert not cache.exists()  # nothing rendered, extracted or matched
+
+
+def test_vary_is_only_read_with_sensitivity_and_only_for_a_setting_of_its_table(
+    dev, tmp_path, capsys
+):
+    cache = tmp_path / "cache"
+    with pytest.raises(SystemExit) as stop:
+        dev.main(["--scene", "street", "--cache", str(cache), "--vary", "break_share"])
+    assert stop.value.code == 2 and "--vary: only with --sensitivity" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:
+        dev.main(["--sensitivity", "--cache", str(cache), "--vary", "no_such_setting"])
+    assert stop.value.code == 2 and "invalid choice" in capsys.readouterr().err
+    assert not cache.exists()
+    assert {"break_inliers", "break_share"} <= set(dev.SENSITIVITY)
