@@ -14,7 +14,9 @@ scores below tau = 0.8, each judged against the renderer's truth (``xdg_filter.d
 *correct*: one model, every camera where it was rendered; *split*: every camera right, but
 in several models, which is not a repair). Printed: pairs
 removed, doppelganger pairs kept, true pairs removed (half their inliers true or more) and,
-of those, the ones with four fifths or more true (not mixed), the verdict and the model sizes.
+of those, the ones with four fifths or more true (not mixed), the verdict and the model sizes,
+and for the conflict scorer the breaks its last model leaves (step 9: the pairs its warning
+names, where the model may still be folded).
 
 ``--views N``, ``--image-scale F``, ``--context-contrast C`` and ``--patches P`` render a
 variant of each kind (N views instead of its default; the image size and focal length times F;
@@ -289,7 +291,10 @@ def scene_rows(demo: DemoScene, workdir: Path, scorers) -> list[dict]:
     rows = [{"run": "unfiltered", **judge(demo, [], workdir)}]
     for scorer in scorers:
         scores = scorer.score(ScoringInputs(candidates, demo.database_path, demo.image_path))
-        rows.append({"run": scorer.name, **judge(demo, removed_by(scores.p_match), workdir)})
+        row = {"run": scorer.name, **judge(demo, removed_by(scores.p_match), workdir)}
+        if (left := getattr(scorer, "details", {}).get("breaks_left")) is not None:
+            row["breaks left"] = len(left)  # step 9: where its last model may still be folded
+        rows.append(row)
     return rows
 
 

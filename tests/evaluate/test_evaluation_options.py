@@ -71,3 +71,19 @@ def test_vary_is_only_read_with_sensitivity_and_only_for_a_setting_of_its_table(
     assert stop.value.code == 2 and "invalid choice" in capsys.readouterr().err
     assert not cache.exists()
     assert {"break_inliers", "break_share"} <= set(dev.SENSITIVITY)
+
+
+@pytest.mark.slow
+def test_the_scene_rows_count_the_breaks_the_conflict_scorers_last_model_leaves(
+    dev, demo_scene, tmp_path
+):
+    """``evaluate_dev_scenes.scene_rows`` prints, for the conflict scorer only, how many
+    breaks its last model leaves (step 9's warning): none on the demo street it repairs; the
+    unfiltered and geometric rows have no such column."""
+    from xdg_filter.scorers.conflict import ConflictScorer
+    from xdg_filter.scorers.geometric import GeometricScorer
+
+    rows = dev.scene_rows(demo_scene, tmp_path, (GeometricScorer(), ConflictScorer()))
+    assert [row["run"] for row in rows] == ["unfiltered", "geometric", "conflict"]
+    assert "breaks left" not in rows[0] and "breaks left" not in rows[1]
+    assert rows[2]["breaks left"] == 0 and rows[2]["verdict"] == "correct"

@@ -19,6 +19,7 @@ from xdg_filter.scorers.base import ScoringInputs
 from xdg_filter.scorers.conflict import (
     ConflictScorer,
     Split,
+    breaks_left_warning,
     first_reconstruction,
     maximum_spanning_tree,
     pairs_inside,
@@ -1594,6 +1595,78 @@ def test_the_breaks_of_a_stretch_split_stay_where_step_5_removed_them(
     else:
         assert all(p[pid] >= 0.8 for pid in breaks) and "capture breaks" in sources
     assert len(details["taken_groups"]) == 1  # step 6 checks the searched split, not the stretch
+
+
+def test_the_breaks_the_last_model_leaves_are_listed_over_every_pair_and_none_in_a_correct_one(
+    turntable, turntable_known
+):
+    """Step 9 (a warning only): in the turntable's correct model with a stretch of three photos
+    moved to their twin's place, the two strong pairs of photos taken one after the other at
+    its ends are breaks the model leaves: listed by name in capture order, largest first, the
+    pairs an earlier round set aside as well (the scorer passes it every candidate pair).
+    The correct model itself leaves none; nor does the scorer with the rule off, or a view
+    without names (no capture order)."""
+    view, _, _, _, order, _, true_pairs = _stretch_moved(turntable, turntable_known, 5, 3)
+    inliers = _all_inliers(turntable.database_path)
+    pairs = [(pid, int(view.image_ids[a]), int(view.image_ids[b])) for pid, a, b in true_pairs]
+    position = {int(r): k for k, r in enumerate(order.tolist())}
+    ends = {pid for pid, a, b in true_pairs if {position[a], position[b]} in ({4, 5}, {7, 8})}
+    left = ConflictScorer().breaks_left([view], pairs, inliers)
+    assert {b["pair_id"] for b in left} == ends
+    names = [view.names[int(r)] for r in order]
+    for b in left:
+        assert names.index(b["image2"]) == names.index(b["image1"]) + 1
+        assert b["inliers"] == len(inliers[b["pair_id"]]) >= 100 and b["carried"] < 0.3
+    assert [b["inliers"] for b in left] == sorted((b["inliers"] for b in left), reverse=True)
+    correct = ModelView.from_reconstruction(turntable_known)
+    everything = [
+        (c.pair_id, c.image_id1, c.image_id2) for c in _inputs(turntable.database_path).candidates
+    ]
+    assert ConflictScorer().breaks_left([correct], everything, inliers) == []
+    assert ConflictScorer(break_inliers=None).breaks_left([view], pairs, inliers) == []
+    view.names = None
+    assert ConflictScorer().breaks_left([view], pairs, inliers) == []
+
+
+class _LeavesBreaks(ConflictScorer):
+    """The conflict scorer whose last model leaves ``count`` breaks (step 9 as given)."""
+
+    def __init__(self, count: int):
+        super().__init__()
+        self.count = count
+
+    def breaks_left(self, views, pairs, inliers):
+        return [
+            {
+                "image1": f"IMG_{k}.jpg",
+                "image2": f"IMG_{k + 1}.jpg",
+                "pair_id": k,
+                "inliers": 400 - k,
+                "carried": 0.05,
+            }
+            for k in range(self.count)
+        ]
+
+
+@pytest.mark.parametrize("count", [0, 1, 5])
+def test_the_breaks_the_last_model_leaves_are_a_warning_and_in_the_details(synthetic, count):
+    """What step 9 finds reaches the summary as one warning naming the first three pairs (the
+    rest counted, in the JSON) and the JSON's scorer details; no p changes."""
+    plain = ConflictScorer().score(_inputs(synthetic.database))
+    scorer = _LeavesBreaks(count)
+    scores = scorer.score(_inputs(synthetic.database))
+    assert scores.p_match == plain.p_match
+    assert len(scorer.details["breaks_left"]) == count
+    said = [w for w in scores.warnings if "still puts apart" in w]
+    if count == 0:
+        assert said == []
+        return
+    (warning,) = said
+    assert f"{count} pair(s) of photos taken one after the other" in warning
+    assert "IMG_0.jpg | IMG_1.jpg (400 inliers, 0.05 carried)" in warning
+    assert "IMG_4.jpg" not in warning  # the fourth pair on: counted, not named
+    assert ("and 2 more" in warning) == (count == 5)
+    assert warning == breaks_left_warning(scorer.details["breaks_left"])
 
 
 def test_break_settings_out_of_range_are_refused():

@@ -183,6 +183,17 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    a doppelganger pair the model does not use, which a later mapping could still pick up,
    goes -- but for a pair that alone joins a group of the model's images (``rejoin``, step 5).
    ``transfer_error=None`` turns it off.
+9. **What the last model still puts apart** (a warning; no p changes;
+   :meth:`ConflictScorer.breaks_left`, session 25): step 4's breaks -- two photos taken one
+   after the other that match by ``break_inliers`` inliers or more, of which the last model
+   carries under ``break_share`` -- over every candidate pair, those the rounds set aside too.
+   Consecutive photos see the same place, so such a pair is true (all 53 measured in session
+   23 were), and a model that puts it apart is wrong there. Measured on the last models of
+   the table's rendered scenes (session 25): left by 25 of the 27 that stay folded or split,
+   and by 2 of the 185 repaired (duplicates 11 and 33: the mapping after the edit is correct,
+   though the scorer's own last model puts those two photos apart). None of the three rules
+   tried on it repaired more scenes than it broke (README, Session 25), so it is said, not
+   acted on: the summary names the pairs, the JSON lists them (``breaks_left``).
 
 No dense image x image array: edges, tree and conflicts live on the candidate pairs.
 """
@@ -276,7 +287,8 @@ class ConflictScorer:
     alternative); ``verify_splits`` ("top": the whole models' splits; "all" or None) and
     ``max_retries`` (8; step 6's check of a round's splits against the next mapping);
     ``break_inliers`` (100; None: off) and ``break_share`` (0.3): step 4's stretch between two
-    capture breaks (:meth:`break_splits`, session 23; the default since session 24).
+    capture breaks (:meth:`break_splits`, session 23; the default since session 24); both
+    also name step 9's warning of the breaks the last model leaves (:meth:`breaks_left`).
     ``num_threads`` is pycolmap's for the mappings: 1 (the default) gives the same scores on
     every run; pycolmap's multi-threaded mapper does not (-1: all cores).
     """
@@ -424,6 +436,8 @@ class ConflictScorer:
                 "images', e.g. one camera shared by images of several sizes): the scorer "
                 "judged them at the frame's edge; check the cameras table"
             )
+        if left := details["breaks_left"]:
+            warnings.append(breaks_left_warning(left))
         return PairScores(p_match=p, warnings=warnings)
 
     # -- the method -----------------------------------------------------------------------------
@@ -470,6 +484,8 @@ class ConflictScorer:
                     p[pid] = min(p[pid], v)
             details["contradicted"] = len(removed) - len(back)  # now removed
             details["rejoined"] = len(back)
+        # Step 9: what the last model still puts apart (a warning; no p changes).
+        details["breaks_left"] = self.breaks_left(views, pairs, inliers)
         last = details["rounds"][0]
         details["pairs_judged"] = last["pairs_judged"]
         details["pairs_not_judged_kept"] = last["pairs_not_judged_kept"]
@@ -725,11 +741,7 @@ class ConflictScorer:
         off = self.break_inliers is None or self.transfer_error is None
         if off or not taken or view.names is None:
             return []
-        order = capture_order(list(view.names))
-        position = np.empty(view.num_images, dtype=np.int64)
-        position[order] = np.arange(len(order))
-        step = np.abs(position[edges[:, 0]] - position[edges[:, 1]])
-        strong = np.flatnonzero((step == 1) & (strength >= self.break_inliers))
+        (order, position), strong = consecutive_pairs(view, edges, strength, self.break_inliers)
         if len(strong) < 2:
             return []
         side = deepest_sides(view.num_images, taken)
@@ -788,6 +800,47 @@ class ConflictScorer:
                 if share == share:  # NaN: too few inliers on 3D points to judge
                     shares[pid] = share
         return shares
+
+    def breaks_left(self, views: list[ModelView], pairs, inliers) -> list[dict]:
+        """Step 9: the breaks of the last mapping's models -- two photos taken one after the
+        other (capture order) that match by at least ``break_inliers`` inliers but of whose
+        inliers the model carries less than ``break_share`` (step 4's break) -- over *every*
+        candidate pair, those the rounds set aside too: a true pair that the model puts apart
+        (the breaks measured were all true pairs), where the model may still be folded.
+        Largest first; none when ``break_inliers`` or ``transfer_error`` is None."""
+        if self.break_inliers is None or self.transfer_error is None:
+            return []
+        found = []
+        for view in views:
+            if view.names is None:
+                continue
+            inside = pairs_inside(view, pairs)
+            if not inside:
+                continue
+            edges = np.array([(a, b) for _, a, b in inside], dtype=np.int64)
+            counts = np.array(
+                [0 if (m := inliers.get(q)) is None else len(m) for q, _, _ in inside]
+            )
+            _, strong = consecutive_pairs(view, edges, counts, self.break_inliers)
+            shares = transferred_shares(
+                view,
+                edges[strong],
+                [inliers.get(inside[k][0]) for k in strong],
+                self.transfer_error,
+            )
+            for k, share in zip(strong.tolist(), shares.tolist(), strict=True):
+                if share < self.break_share:  # (NaN: too few inliers on 3D points, no break)
+                    a, b = sorted(edges[k].tolist(), key=lambda r: view.names[r])
+                    found.append(
+                        {
+                            "image1": view.names[a],
+                            "image2": view.names[b],
+                            "pair_id": int(inside[k][0]),
+                            "inliers": int(counts[k]),
+                            "carried": round(float(share), 3),
+                        }
+                    )
+        return sorted(found, key=lambda b: (-b["inliers"], b["pair_id"]))
 
     def rejoined(self, views: list[ModelView], pairs, inliers, removed: dict) -> set[int]:
         """Step 8's guard: of the ``removed`` pairs (pair id -> transferred share), those that
@@ -1119,6 +1172,37 @@ def pairs_inside(view: ModelView, pairs) -> list[tuple[int, int, int]]:
     images are both in ``view``."""
     row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
     return [(pid, row[a], row[b]) for pid, a, b in pairs if a in row and b in row]
+
+
+def consecutive_pairs(view: ModelView, edges: np.ndarray, strength, min_inliers: int):
+    """((capture order, each row's place in it), indices of the ``edges`` between two photos
+    taken one after the other -- next to each other in the capture order of the names, not
+    cyclic -- with at least ``min_inliers`` inliers (``strength``: each edge's))."""
+    order = capture_order(list(view.names))
+    position = np.empty(view.num_images, dtype=np.int64)
+    position[order] = np.arange(len(order))
+    if len(edges) == 0:
+        return (order, position), np.zeros(0, dtype=np.int64)
+    step = np.abs(position[edges[:, 0]] - position[edges[:, 1]])
+    return (order, position), np.flatnonzero((step == 1) & (np.asarray(strength) >= min_inliers))
+
+
+def breaks_left_warning(left: list[dict]) -> str:
+    """The summary's warning for step 9's breaks (:meth:`ConflictScorer.breaks_left`)."""
+    shown = ", ".join(
+        f"{b['image1']} | {b['image2']} ({b['inliers']} inliers, {b['carried']:.2f} carried)"
+        for b in left[:3]
+    )
+    more = (
+        f" and {len(left) - 3} more (--json: scorer_details.breaks_left)" if len(left) > 3 else ""
+    )
+    return (
+        f"the conflict scorer's last model still puts apart {len(left)} pair(s) of photos taken "
+        f"one after the other that match strongly: {shown}{more}. The model may still be "
+        "folded there (on the rendered scenes such a pair was left by 25 of the 27 that stayed "
+        "folded or split and by 2 of the 185 repaired): check those photos in the model "
+        "before trusting it"
+    )
 
 
 def looked_at(details: dict, num_pairs: int) -> str:
