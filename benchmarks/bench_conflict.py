@@ -11,7 +11,8 @@ cameras along a walk facing a wall of 3D points, each camera observing the point
 view, every image paired with its next ``pairs / images`` images, inliers = the points a pair
 shares. No fold: every candidate split is evaluated and none is taken (the search is the cost;
 a taken split only adds a search on each side), then step 8 (each pair's inliers carried
-through the model: every pair agrees with it here, so none is contradicted), and apart from
+through the model: every pair agrees with it here, so none is contradicted) and step 9 (the
+breaks the last model leaves: none here), and apart from
 the score, step 6's check of a split against the next mapping (here the same view) for two
 splits: the walk's halves and its even and odd images (half of all pairs across). Each size runs in
 a fresh process, so its peak memory (ru_maxrss) is its own; a tenth-size run in the same call
@@ -126,8 +127,14 @@ def measure(num_images: int, num_pairs: int, search: str) -> dict:
     # Step 8 runs once, on the last round's model (score_rounds): here on the same view.
     step8 = time.perf_counter()
     contradicted = scorer.contradicted([view], pairs, inliers)
+    step9 = time.perf_counter()
+    step8 = step9 - step8
+    # Step 9 (the breaks the last model leaves, a warning) runs once after it, over every pair:
+    # every consecutive pair is carried here, so it finds none (the name sort and one transfer
+    # of the consecutive pairs are its cost).
+    left = scorer.breaks_left([view], pairs, inliers)
     seconds = time.perf_counter() - start
-    step8 = time.perf_counter() - step8
+    step9 = time.perf_counter() - step9
     # Step 6's check of a round's splits against the next mapping (here the same view): the
     # walk's two halves (few pairs across) and its even and odd images (half the pairs across,
     # a worst case), each as a split the round before took.
@@ -161,6 +168,7 @@ def measure(num_images: int, num_pairs: int, search: str) -> dict:
         "build s": round(built, 1),
         "score s": round(seconds, 1),
         "of it step 8 s": round(step8, 1),
+        "of it step 9 s": round(step9, 2),
         "step 6 check s (halves / alternate)": f"{check_halves:.1f} / {check_alternate:.1f}",
         "step 4 stretch look s (halves taken)": round(look, 2),
         "peak GiB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
@@ -168,6 +176,7 @@ def measure(num_images: int, num_pairs: int, search: str) -> dict:
         "kept": sum(v == 1.0 for v in p.values()),
         "contradicted": sum(v < scorer.contradicted_share for v in contradicted.values()),
         "stretches": len(stretches),
+        "breaks left": len(left),
     }
 
 
