@@ -24,7 +24,9 @@ from xdg_filter.scorers.conflict import (
     maximum_spanning_tree,
     pairs_inside,
     rays_between,
+    repairs,
     spectral_order,
+    stretch_cut,
     tree_side,
 )
 from xdg_filter.scorers.model_view import ModelView
@@ -1667,6 +1669,158 @@ def test_the_breaks_the_last_model_leaves_are_a_warning_and_in_the_details(synth
     assert "IMG_4.jpg" not in warning  # the fourth pair on: counted, not named
     assert ("and 2 more" in warning) == (count == 5)
     assert warning == breaks_left_warning(scorer.details["breaks_left"])
+
+
+def _moved_stretch_state(turntable, turntable_known):
+    """The turntable's correct model with photos 5-7 of the capture order moved to their
+    twin's place, every candidate pair of the scene, p as a round leaves it (the doppelganger
+    pairs removed, the rest kept) and the moved rows and their places."""
+    view, _, _, _, order, moved, _ = _stretch_moved(turntable, turntable_known, 5, 3)
+    inliers = _all_inliers(turntable.database_path)
+    pairs = [
+        (c.pair_id, c.image_id1, c.image_id2) for c in _inputs(turntable.database_path).candidates
+    ]
+    doppelgangers = set(turntable.doppelganger_pair_ids)
+    p = {pid: 0.0 if pid in doppelgangers else 1.0 for pid, _, _ in pairs}
+    return view, pairs, inliers, p, order, moved
+
+
+def test_the_stretch_beside_a_break_is_a_candidate_and_its_end_pairs_stay(
+    turntable, turntable_known
+):
+    """Step 10's candidates: the moved stretch lies between two breaks, each a seam, so it is
+    a candidate (from either break), every candidate holds fewer than half the images, and
+    the correct model, with no break, has none (nor the rule off). Its attempt sets aside
+    every pair between it and the rest but the two of photos taken one after the other at its
+    ends."""
+    view, pairs, inliers, p, order, moved = _moved_stretch_state(turntable, turntable_known)
+    scorer = ConflictScorer(repair_breaks=True)
+    found = scorer.repair_stretches(view, pairs, inliers, p)
+    assert any(sorted(f.tolist()) == sorted(moved.tolist()) for f in found)
+    assert all(1 <= len(f) < view.num_images / 2 for f in found)
+    correct = ModelView.from_reconstruction(turntable_known)
+    assert scorer.repair_stretches(correct, pairs, inliers, p) == []
+    off = ConflictScorer(break_inliers=None, repair_breaks=True)
+    assert off.repair_stretches(view, pairs, inliers, p) == []
+    names, cut, ends = stretch_cut(view, np.sort(moved), pairs)
+    assert names == [view.names[int(r)] for r in moved]  # in capture order
+    position = {int(r): k for k, r in enumerate(order.tolist())}
+    row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
+    for pid, a, b in pairs:
+        if a not in row or b not in row or (row[a] in moved.tolist()) == (row[b] in moved.tolist()):
+            assert pid not in cut and pid not in ends
+            continue
+        step = abs(position[row[a]] - position[row[b]])
+        assert (pid in ends) == (step in (1, view.num_images - 1)) and (pid in cut) != (pid in ends)
+    assert len(ends) == 2
+
+
+def _stamped_copy(turntable, tmp_path):
+    from xdg_filter.colmap.mapping import copy_database
+    from xdg_filter.colmap.sqlite_files import database_stamp
+
+    database = tmp_path / "database.db"
+    copy_database(turntable.database_path, database)
+    return database, database_stamp(database)
+
+
+@pytest.mark.slow
+def test_a_mapping_without_the_pairs_that_hold_the_stretch_is_taken_when_it_leaves_fewer_breaks(
+    turntable, turntable_known, tmp_path
+):
+    """Step 10 on real mappings: with the stretch's pairs to the rest set aside but its two end
+    pairs, pycolmap maps it at its place, the two breaks are gone, and the attempt is taken:
+    its cut pairs get p = 0, its end pairs p = 1, and the models it returns leave no break.
+    The user's database is only read."""
+    view, pairs, inliers, p, _, moved = _moved_stretch_state(turntable, turntable_known)
+    database, stamp = _stamped_copy(turntable, tmp_path)
+    digest = hashlib.sha256(database.read_bytes()).hexdigest()
+    scorer = ConflictScorer(repair_breaks=True)
+    details = {"breaks_left": scorer.breaks_left([view], pairs, inliers)}
+    details.update(mapping_seconds=0.0, mappings=1)
+    assert len(details["breaks_left"]) == 2
+    after = scorer.repaired(
+        database, turntable.image_path, pairs, inliers, p, [view], stamp, details
+    )
+    assert after is not None and scorer.breaks_left(after, pairs, inliers) == []
+    record = details["break_repair"]
+    taken = record["attempts"][record["taken"]]
+    assert taken["breaks_left"] == 0 and taken["models"] == 1 and taken["registered"] == 32
+    _, cut, ends = stretch_cut(view, np.sort(moved), pairs)
+    if taken["images"][2] == len(moved):  # the moved stretch itself (another may do as well)
+        assert all(p[pid] == 0.0 for pid in cut) and all(p[pid] == 1.0 for pid in ends)
+    assert details["mappings"] == 1 + len(record["attempts"])
+    assert hashlib.sha256(database.read_bytes()).hexdigest() == digest
+    assert "stretch(es) beside a break mapped again" in _evidence(details)
+
+
+def _evidence(details: dict) -> str:
+    from xdg_filter.scorers.conflict import looked_at
+
+    rounds = [{"models": 1, "splits": []}]
+    return looked_at(
+        {**details, "rounds": rounds, "pairs_judged": 0, "pairs_not_judged_kept": 0}, 0
+    )
+
+
+@pytest.mark.slow
+def test_no_attempt_is_taken_that_leaves_no_fewer_breaks_than_before(
+    turntable, turntable_known, tmp_path
+):
+    """The same attempts, told that the model they start from left no break: none leaves
+    fewer, so none is taken and p is as it was (each attempt is still recorded)."""
+    view, pairs, inliers, p, _, _ = _moved_stretch_state(turntable, turntable_known)
+    database, stamp = _stamped_copy(turntable, tmp_path)
+    scorer = ConflictScorer(repair_breaks=True)
+    details = {"breaks_left": [], "mapping_seconds": 0.0, "mappings": 1}
+    before = dict(p)
+    assert (
+        scorer.repaired(database, turntable.image_path, pairs, inliers, p, [view], stamp, details)
+        is None
+    )
+    assert p == before and details["break_repair"]["taken"] is None
+    assert details["break_repair"]["attempts"]
+
+
+@pytest.mark.parametrize(
+    "after, taken",
+    [
+        ((0, 1, 40), True),
+        ((1, 1, 40), True),
+        ((2, 1, 40), False),  # as many breaks
+        ((0, 2, 40), False),  # a model more
+        ((0, 1, 33), False),  # a stretch left unregistered (or in a model under 10 images)
+        ((0, 1, 41), True),
+    ],
+)
+def test_an_attempt_is_taken_only_with_fewer_breaks_no_more_models_and_no_fewer_images(
+    after, taken
+):
+    assert repairs((2, 1, 40), after) is taken
+
+
+def test_step_10_refuses_a_database_another_process_wrote_to_meanwhile(
+    turntable, turntable_known, tmp_path
+):
+    """Each attempt maps a fresh copy of the user's database: when another process wrote to
+    it since the scoring began, the scorer stops (exit 14) before mapping it."""
+    from xdg_filter.errors import DatabaseChanged
+
+    view, pairs, inliers, p, _, _ = _moved_stretch_state(turntable, turntable_known)
+    database, stamp = _stamped_copy(turntable, tmp_path)
+    _another_tool_writes(database)
+    scorer = ConflictScorer(repair_breaks=True)
+    details = {"breaks_left": scorer.breaks_left([view], pairs, inliers)}
+    details.update(mapping_seconds=0.0, mappings=1)
+    before = dict(p)
+    with pytest.raises(DatabaseChanged, match="another process wrote to the database"):
+        scorer.repaired(database, turntable.image_path, pairs, inliers, p, [view], stamp, details)
+    assert p == before
+
+
+def test_a_repair_setting_that_is_not_a_flag_is_refused():
+    with pytest.raises(ValueError, match="repair_breaks must be True or False"):
+        ConflictScorer(repair_breaks=1)
 
 
 def test_break_settings_out_of_range_are_refused():

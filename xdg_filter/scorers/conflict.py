@@ -194,6 +194,20 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    though the scorer's own last model puts those two photos apart). None of the three rules
    tried on it repaired more scenes than it broke (README, Session 25), so it is said, not
    acted on: the summary names the pairs, the JSON lists them (``breaks_left``).
+10. **Mapping again without what holds a stretch beside a break** (``repair_breaks``,
+    session 25, **off by default**: :meth:`ConflictScorer.repaired`): where step 9 finds
+    breaks, each stretch of the capture order (taken as a ring) from a break to the next
+    *seam* on either side -- two photos taken one after the other that are no candidate
+    pair, a pair removed, or one the model carries under :data:`SEAM_SHARE` (0.7) of --
+    shorter than half the model is one attempt (at most ``max_retries``): a fresh private
+    copy without every pair between the stretch and the rest of its model but the two of
+    photos taken one after the other at its ends (true, as step 9 says), mapped. The
+    attempt whose models leave the fewest breaks is taken if they are fewer than before, in
+    no more models, registering no fewer images (:func:`repairs`); its cut pairs get
+    p = 0, its two end pairs p = 1. Step 9's detector is the test: a fold leaves breaks,
+    a correct model almost never does, so an attempt that removes them put the stretch
+    where its neighbours are. It only runs where step 9 found breaks (2 of the 185 rendered
+    scenes repaired without it); measured in README, Session 25.
 
 No dense image x image array: edges, tree and conflicts live on the candidate pairs.
 """
@@ -234,6 +248,9 @@ from xdg_filter.scorers.splits import (
 KEEP_THRESHOLD = 0.8  # the pipeline's default tau: a round sets aside what it would remove
 LEVEL_Z = 12.0  # step 3: standard errors a split's conflict must stand above its search's level
 BREAK_INLIERS = 100  # step 4: inliers of two photos taken one after the other that make a break
+# Step 10: a pair of photos taken one after the other that the model carries less of than this
+# ends a stretch beside a break (measured at 0.7 only: step 10 is off by default).
+SEAM_SHARE = 0.7
 MIN_ERROR = 1e-3  # a standard error below this (pairs that all agree) counts as this
 
 
@@ -288,7 +305,9 @@ class ConflictScorer:
     ``max_retries`` (8; step 6's check of a round's splits against the next mapping);
     ``break_inliers`` (100; None: off) and ``break_share`` (0.3): step 4's stretch between two
     capture breaks (:meth:`break_splits`, session 23; the default since session 24); both
-    also name step 9's warning of the breaks the last model leaves (:meth:`breaks_left`).
+    also name step 9's warning of the breaks the last model leaves (:meth:`breaks_left`);
+    ``repair_breaks`` (False): step 10's mapping again without what holds a stretch beside
+    such a break (:meth:`repaired`, session 25).
     ``num_threads`` is pycolmap's for the mappings: 1 (the default) gives the same scores on
     every run; pycolmap's multi-threaded mapper does not (-1: all cores).
     """
@@ -325,6 +344,7 @@ class ConflictScorer:
         rejoin: bool = True,
         break_inliers: int | None = BREAK_INLIERS,
         break_share: float = 0.3,
+        repair_breaks: bool = False,
     ):
         if not 0.0 < min_conflict < 1.0:
             raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
@@ -346,6 +366,8 @@ class ConflictScorer:
             raise ValueError(f"contradicted_share must be in (0, 1], got {contradicted_share}")
         if break_inliers is not None and break_inliers < 1:
             raise ValueError(f"break_inliers must be >= 1 (or None), got {break_inliers}")
+        if not isinstance(repair_breaks, bool):
+            raise ValueError(f"repair_breaks must be True or False, got {repair_breaks!r}")
         if not 0.0 < break_share < 1.0:
             raise ValueError(f"break_share must be in (0, 1), got {break_share}")
         if bound_z is not None and bound_z <= 0:
@@ -374,6 +396,8 @@ class ConflictScorer:
         # None (off), or the fewest inliers of a break.
         self.break_inliers = break_inliers
         self.break_share = break_share
+        # Step 10 (session 25, off by default): re-map the stretches beside step 9's breaks.
+        self.repair_breaks = repair_breaks
         self.contradicted_share = contradicted_share
         self.pair_rule = pair_rule
         self.split_measure = split_measure
@@ -450,6 +474,9 @@ class ConflictScorer:
         ``first``: the first round's (models, seconds) when already mapped (a sweep over
         settings maps once).
         """
+        from xdg_filter.colmap.sqlite_files import database_stamp
+
+        stamp = database_stamp(Path(database))  # step 10's fresh copies are checked against it
         p = {pid: 1.0 for pid, _, _ in pairs}
         details: dict = {
             "rounds": [],
@@ -486,6 +513,12 @@ class ConflictScorer:
             details["rejoined"] = len(back)
         # Step 9: what the last model still puts apart (a warning; no p changes).
         details["breaks_left"] = self.breaks_left(views, pairs, inliers)
+        if self.repair_breaks and details["breaks_left"] and self.transfer_error is not None:
+            # Step 10: a mapping without the pairs that hold a stretch beside a break.
+            repaired = self.repaired(database, images, pairs, inliers, p, views, stamp, details)
+            if repaired is not None:
+                views = repaired
+                details["breaks_left"] = self.breaks_left(views, pairs, inliers)
         last = details["rounds"][0]
         details["pairs_judged"] = last["pairs_judged"]
         details["pairs_not_judged_kept"] = last["pairs_not_judged_kept"]
@@ -800,6 +833,117 @@ class ConflictScorer:
                 if share == share:  # NaN: too few inliers on 3D points to judge
                     shares[pid] = share
         return shares
+
+    def repaired(self, database, images, pairs, inliers, p, views, stamp, details):
+        """Step 10 (``repair_breaks``): for each stretch beside a break of the last model
+        (:meth:`repair_stretches`, at most ``max_retries`` of them), a fresh private copy
+        without every pair between the stretch and the rest of its model but the two of photos
+        taken one after the other at its ends, mapped. The attempt whose models leave the
+        fewest breaks (step 9) is taken if they are fewer than before, in no more models,
+        registering no fewer images: its cut pairs get p = 0, its end pairs p = 1 (updates
+        ``p`` in place), and its models are returned (None: no attempt taken)."""
+        from xdg_filter.colmap.mapping import copy_database
+        from xdg_filter.colmap.sqlite_files import check_database_unchanged
+
+        before = (len(details["breaks_left"]), len(views), sum(v.num_images for v in views))
+        removed = {pid for pid, v in p.items() if v < KEEP_THRESHOLD}
+        trials = []
+        for view in views:
+            for stretch in self.repair_stretches(view, pairs, inliers, p):
+                trials.append(stretch_cut(view, stretch, pairs))
+        trials = trials[: self.max_retries]
+        num_images = sum(v.num_images for v in views)  # for the progress bar
+        record, best = [], None
+        with tempfile.TemporaryDirectory(prefix="xdg-conflict-repair-") as scratch:
+            for number, (names, cut, ends) in enumerate(trials):
+                copy = Path(scratch) / f"attempt{number}.db"
+                copy_database(Path(database), copy)
+                check_database_unchanged(
+                    Path(database), stamp, "the conflict scorer mapped its private copies"
+                )
+                set_aside(copy, sorted((removed | cut) - ends))
+                try:
+                    models, seconds = reconstruct(
+                        copy, images, Path(scratch) / f"m{number}", self, num_images
+                    )
+                except MappingError as err:
+                    raise MappingError(
+                        f"{database}: the conflict scorer's mapping of a private copy failed "
+                        f"(nothing was edited): {err}"
+                    ) from err
+                details["mapping_seconds"] += seconds
+                details["mappings"] += 1
+                after = [ModelView.from_reconstruction(m) for m in models]
+                left = len(self.breaks_left(after, pairs, inliers))
+                shape = (len(after), sum(v.num_images for v in after))
+                record.append(
+                    {
+                        "images": [names[0], names[-1], len(names)],
+                        "pairs_cut": len(cut),
+                        "breaks_left": left,
+                        "models": shape[0],
+                        "registered": shape[1],
+                    }
+                )
+                if repairs(before, (left, *shape)) and (
+                    best is None or left < record[best[0]]["breaks_left"]
+                ):
+                    best = (number, cut, ends, after)
+        details["break_repair"] = {"attempts": record, "taken": None if best is None else best[0]}
+        if best is None:
+            return None
+        _, cut, ends, after = best
+        for pid in cut:
+            p[pid] = 0.0
+        for pid in ends:
+            p[pid] = 1.0
+        return after
+
+    def repair_stretches(self, view: ModelView, pairs, inliers, p) -> list[np.ndarray]:
+        """Step 10's candidates in one model (rows): for each break (step 9's, the capture
+        order taken as a ring here), the stretch of photos on either side of it up to the
+        next *seam* -- two photos taken one after the other that are no candidate pair, or a
+        pair removed (p below tau), or one the model carries under :data:`SEAM_SHARE` of --
+        when it holds fewer than half the model's images. Each stretch once, in order."""
+        if view.names is None or self.break_inliers is None:
+            return []
+        n = view.num_images
+        order = capture_order(list(view.names))
+        position = np.empty(n, dtype=np.int64)
+        position[order] = np.arange(n)
+        place = {}  # place k of the ring: the photos order[k], order[k + 1 mod n]
+        for pid, a, b in pairs_inside(view, pairs):
+            low, high = sorted((int(position[a]), int(position[b])))
+            if high - low == 1:
+                place[low] = (pid, a, b)
+            elif (low, high) == (0, n - 1) and n > 2:
+                place[n - 1] = (pid, a, b)
+        if not place:
+            return []
+        keys = sorted(place)
+        edges = np.array([place[k][1:] for k in keys], dtype=np.int64)
+        shares = transferred_shares(
+            view, edges, [inliers.get(place[k][0]) for k in keys], self.transfer_error
+        )
+        share = dict(zip(keys, shares.tolist(), strict=True))
+        seams = [
+            k
+            for k in range(n)
+            if k not in place or p[place[k][0]] < KEEP_THRESHOLD or share[k] < SEAM_SHARE
+        ]  # (NaN: too few inliers on 3D points to tell, no seam)
+        strong = {k for k in place if len(inliers.get(place[k][0], ())) >= self.break_inliers}
+        found: list[np.ndarray] = []
+        for b in (k for k in range(n) if k in strong and share[k] < self.break_share):
+            others = [k for k in seams if k != b]
+            if not others:
+                continue
+            after = min(others, key=lambda k: (k - b) % n)
+            before = min(others, key=lambda k: (b - k) % n)
+            for start, length in ((before + 1, (b - before) % n), (b + 1, (after - b) % n)):
+                rows = np.sort(order[(start + np.arange(length)) % n])
+                if 1 <= length < n / 2 and not any(np.array_equal(rows, f) for f in found):
+                    found.append(rows)
+        return found
 
     def breaks_left(self, views: list[ModelView], pairs, inliers) -> list[dict]:
         """Step 9: the breaks of the last mapping's models -- two photos taken one after the
@@ -1187,6 +1331,32 @@ def consecutive_pairs(view: ModelView, edges: np.ndarray, strength, min_inliers:
     return (order, position), np.flatnonzero((step == 1) & (np.asarray(strength) >= min_inliers))
 
 
+def stretch_cut(view: ModelView, stretch: np.ndarray, pairs) -> tuple[list, set, set]:
+    """Step 10's attempt for ``stretch`` (rows of ``view``): its image names in capture order,
+    the candidate pairs between it and the rest of the model to set aside, and the pairs of
+    photos taken one after the other (the capture order as a ring) among them, which stay."""
+    n = view.num_images
+    order = capture_order(list(view.names))
+    position = np.empty(n, dtype=np.int64)
+    position[order] = np.arange(n)
+    inside = np.zeros(n, dtype=bool)
+    inside[stretch] = True
+    cut, ends = set(), set()
+    for pid, a, b in pairs_inside(view, pairs):
+        if inside[a] != inside[b]:
+            step = abs(int(position[a]) - int(position[b]))
+            (ends if step in (1, n - 1) else cut).add(pid)
+    names = [view.names[r] for r in sorted(stretch.tolist(), key=lambda r: position[r])]
+    return names, cut, ends
+
+
+def repairs(before: tuple[int, int, int], after: tuple[int, int, int]) -> bool:
+    """Whether step 10 takes an attempt: (breaks left, models, images registered) after it
+    against before -- fewer breaks, in no more models, registering no fewer images (a stretch
+    cut off into a model of its own, or left unregistered, is no repair)."""
+    return after[0] < before[0] and after[1] <= before[1] and after[2] >= before[2]
+
+
 def breaks_left_warning(left: list[dict]) -> str:
     """The summary's warning for step 9's breaks (:meth:`ConflictScorer.breaks_left`)."""
     shown = ", ".join(
@@ -1238,6 +1408,17 @@ def looked_at(details: dict, num_pairs: int) -> str:
         + (
             f", {details['contradicted']} pair(s) the last model contradicts"
             if details.get("contradicted")
+            else ""
+        )
+        + (
+            f"; {len(repair['attempts'])} stretch(es) beside a break mapped again without "
+            "the pairs that hold them"
+            + (
+                ""
+                if repair["taken"] is None
+                else f", one taken ({repair['attempts'][repair['taken']]['pairs_cut']} pairs cut)"
+            )
+            if (repair := details.get("break_repair"))
             else ""
         )
         + (
