@@ -189,11 +189,11 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    carries under ``break_share`` -- over every candidate pair, those the rounds set aside too.
    Consecutive photos see the same place, so such a pair is true (all 53 measured in session
    23 were), and a model that puts it apart is wrong there. Measured on the last models of
-   the table's rendered scenes (session 25): left by 25 of the 27 that stay folded or split,
-   and by 2 of the 185 repaired (duplicates 11 and 33: the mapping after the edit is correct,
-   though the scorer's own last model puts those two photos apart). None of the three rules
-   tried on it repaired more scenes than it broke (README, Session 25), so it is said, not
-   acted on: the summary names the pairs, the JSON lists them (``breaks_left``).
+   212 rendered scenes (session 25: the README's scene table and street 3-7): left by 25 of
+   the 27 that stay folded or split, and by 2 of the 185 repaired (duplicates 11 and 33: the
+   mapping after the edit is correct, though the scorer's own last model puts those two
+   photos apart). The summary names the pairs, the JSON lists them (``breaks_left``); step
+   10, when asked, acts on them.
 10. **Mapping again without what holds a stretch beside a break** (``repair_breaks``,
     session 25, **off by default**: :meth:`ConflictScorer.repaired`): where step 9 finds
     breaks, each stretch of the capture order (taken as a ring) from a break to the next
@@ -1369,7 +1369,7 @@ def breaks_left_warning(left: list[dict]) -> str:
     return (
         f"the conflict scorer's last model still puts apart {len(left)} pair(s) of photos taken "
         f"one after the other that match strongly: {shown}{more}. The model may still be "
-        "folded there (on the rendered scenes such a pair was left by 25 of the 27 that stayed "
+        "folded there (on 212 rendered scenes such a pair was left by 25 of the 27 that stayed "
         "folded or split and by 2 of the 185 repaired): check those photos in the model "
         "before trusting it"
     )
