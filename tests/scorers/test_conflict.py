@@ -1626,6 +1626,15 @@ def test_the_breaks_the_last_model_leaves_are_listed_over_every_pair_and_none_in
     ]
     assert ConflictScorer().breaks_left([correct], everything, inliers) == []
     assert ConflictScorer(break_inliers=None).breaks_left([view], pairs, inliers) == []
+    # Named as a camera numbers them, unpadded, the break 4 | 5 now IMG_9 | IMG_10: still in
+    # capture order.
+    view.names = tuple(f"IMG_{position[r] + 5}.jpg" for r in range(view.num_images))
+    renamed = ConflictScorer().breaks_left([view], pairs, inliers)
+    assert ("IMG_9.jpg", "IMG_10.jpg") in [(b["image1"], b["image2"]) for b in renamed]
+    assert [(b["image1"], b["image2"]) for b in renamed] == [
+        (f"IMG_{names.index(b['image1']) + 5}.jpg", f"IMG_{names.index(b['image2']) + 5}.jpg")
+        for b in left
+    ]
     view.names = None
     assert ConflictScorer().breaks_left([view], pairs, inliers) == []
 

@@ -965,7 +965,7 @@ class ConflictScorer:
             counts = np.array(
                 [0 if (m := inliers.get(q)) is None else len(m) for q, _, _ in inside]
             )
-            _, strong = consecutive_pairs(view, edges, counts, self.break_inliers)
+            (_, position), strong = consecutive_pairs(view, edges, counts, self.break_inliers)
             shares = transferred_shares(
                 view,
                 edges[strong],
@@ -974,7 +974,7 @@ class ConflictScorer:
             )
             for k, share in zip(strong.tolist(), shares.tolist(), strict=True):
                 if share < self.break_share:  # (NaN: too few inliers on 3D points, no break)
-                    a, b = sorted(edges[k].tolist(), key=lambda r: view.names[r])
+                    a, b = sorted(edges[k].tolist(), key=lambda r: position[r])  # as taken
                     found.append(
                         {
                             "image1": view.names[a],
