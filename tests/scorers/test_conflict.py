@@ -21,6 +21,7 @@ from xdg_filter.scorers.conflict import (
     Split,
     breaks_left_warning,
     first_reconstruction,
+    map_copy,
     maximum_spanning_tree,
     pairs_inside,
     rays_between,
@@ -1825,6 +1826,23 @@ def test_step_10_refuses_a_database_another_process_wrote_to_meanwhile(
     with pytest.raises(DatabaseChanged, match="another process wrote to the database"):
         scorer.repaired(database, turntable.image_path, pairs, inliers, p, [view], stamp, details)
     assert p == before
+
+
+def test_a_failed_mapping_of_a_private_copy_names_the_users_database(synthetic, tmp_path):
+    """The rounds and step 10 map private copies through one helper: when the mapper cannot
+    run (here its model folder cannot be made: a file is in the way) the error names the
+    user's database and says nothing was edited (exit 12)."""
+    from xdg_filter.errors import ExitCode, MappingError
+
+    copy = tmp_path / "copy.db"
+    shutil.copy(synthetic.database, copy)
+    blocker = tmp_path / "a file"
+    blocker.write_text("")
+    message = "the conflict scorer's mapping of a private copy failed \\(nothing was edited\\)"
+    with pytest.raises(MappingError, match=message) as caught:
+        map_copy(synthetic.database, copy, None, blocker / "model", ConflictScorer(), 0)
+    assert str(caught.value).startswith(str(synthetic.database))
+    assert caught.value.code == ExitCode.MAPPING
 
 
 def test_a_repair_setting_that_is_not_a_flag_is_refused():

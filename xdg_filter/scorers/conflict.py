@@ -542,15 +542,8 @@ class ConflictScorer:
                 if mappings == 0 and first is not None:
                     models, seconds = first
                 else:
-                    try:
-                        models, seconds = reconstruct(
-                            copy, images, Path(scratch) / f"s{mappings}", self, num_images
-                        )
-                    except MappingError as err:
-                        raise MappingError(
-                            f"{database}: the conflict scorer's mapping of a private copy failed "
-                            f"(nothing was edited): {err}"
-                        ) from err
+                    output = Path(scratch) / f"s{mappings}"
+                    models, seconds = map_copy(database, copy, images, output, self, num_images)
                 mappings += 1
                 details["mapping_seconds"] += seconds
                 views = [
@@ -862,15 +855,8 @@ class ConflictScorer:
                     Path(database), stamp, "the conflict scorer mapped its private copies"
                 )
                 set_aside(copy, sorted((removed | cut) - ends))
-                try:
-                    models, seconds = reconstruct(
-                        copy, images, Path(scratch) / f"m{number}", self, num_images
-                    )
-                except MappingError as err:
-                    raise MappingError(
-                        f"{database}: the conflict scorer's mapping of a private copy failed "
-                        f"(nothing was edited): {err}"
-                    ) from err
+                output = Path(scratch) / f"m{number}"
+                models, seconds = map_copy(database, copy, images, output, self, num_images)
                 details["mapping_seconds"] += seconds
                 details["mappings"] += 1
                 after = [ModelView.from_reconstruction(m) for m in models]
@@ -1448,6 +1434,18 @@ def reconstruct(
         progress=True,
     )
     return [pycolmap.Reconstruction(str(m.path)) for m in result.models], result.seconds
+
+
+def map_copy(database, copy: Path, images, output: Path, scorer, num_images: int):
+    """:func:`reconstruct` of the private ``copy`` of ``database``; a mapper failure names the
+    user's database and says that nothing was edited."""
+    try:
+        return reconstruct(copy, images, output, scorer, num_images)
+    except MappingError as err:
+        raise MappingError(
+            f"{database}: the conflict scorer's mapping of a private copy failed "
+            f"(nothing was edited): {err}"
+        ) from err
 
 
 def set_aside(database: Path, pair_ids: list[int]) -> None:
