@@ -98,6 +98,10 @@ SENSITIVITY = {
     # settings at -/+50 %, and the rule off.
     "break_inliers": (100, 50, 150, None),
     "break_share": (0.3, 0.15, 0.45),
+    # Step 10 (session 25, off by default): the rule, and its seam's share at -50 % and at
+    # +50 % of its margin below 1.
+    "repair_breaks": (False, True),
+    "seam_share": (0.7, 0.35, 0.85),
 }
 
 
@@ -307,18 +311,32 @@ def sensitivity_row(demo: DemoScene, workdir: Path, base: dict, vary=None) -> di
 
     def verdict(settings: dict) -> str:
         scorer = ConflictScorer(**settings)
-        p, _ = scorer.score_rounds(demo.database_path, demo.image_path, pairs, inliers, first)
-        return judge(demo, removed_by(p), workdir)["verdict"]
+        p, details = scorer.score_rounds(demo.database_path, demo.image_path, pairs, inliers, first)
+        shown = judge(demo, removed_by(p), workdir)["verdict"]
+        if (details.get("break_repair") or {}).get("taken") is not None:
+            shown += " (step 10)"  # where step 10's mapping decided the cell
+        return shown
 
     row = {"default": verdict(base)}
-    for name, (_, *changed) in SENSITIVITY.items():
+    for label, settings in sensitivity_cells(base, vary):
+        row[label] = verdict(settings)
+    return row
+
+
+def sensitivity_cells(base: dict, vary=None) -> list[tuple[str, dict]]:
+    """The grid's cells around ``base``: each setting of SENSITIVITY (only those named in
+    ``vary`` when given) at each of its values but the one ``base`` holds, one at a time --
+    so a rule switched on in ``base`` (``repair_breaks=True``) gets its "off" cell."""
+    cells = []
+    for name, values in SENSITIVITY.items():
         if vary and name not in vary:
             continue
-        for value in changed:
+        at = base.get(name, values[0])
+        for value in (v for v in values if v != at):
             number = isinstance(value, int | float) and not isinstance(value, bool)
             shown = f"{value:g}" if number else str(value)  # True, "all", None as they are
-            row[f"{name}={shown}"] = verdict(base | {name: value})
-    return row
+            cells.append((f"{name}={shown}", base | {name: value}))
+    return cells
 
 
 def print_table(rows: list[dict]) -> None:

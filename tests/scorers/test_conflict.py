@@ -1855,3 +1855,26 @@ def test_break_settings_out_of_range_are_refused():
         ConflictScorer(break_inliers=0)
     with pytest.raises(ValueError, match="break_share must be in"):
         ConflictScorer(break_share=1.0)
+
+
+def test_a_seam_share_ends_the_stretches_where_the_model_carries_less_of_a_pair(
+    turntable, turntable_known
+):
+    """``seam_share``: a consecutive pair the model carries less of ends a stretch. The moved
+    photos' stretch lies between two breaks, so it is found at any seam share; at 1.0 (every
+    pair a seam: none is carried more than wholly) shorter stretches beside the breaks are
+    candidates too. Out of range, it is refused."""
+    view, pairs, inliers, p, _, moved = _moved_stretch_state(turntable, turntable_known)
+    at = {
+        share: ConflictScorer(repair_breaks=True, seam_share=share).repair_stretches(
+            view, pairs, inliers, p
+        )
+        for share in (0.35, 0.7, 1.0)
+    }
+    for found in at.values():
+        assert any(sorted(f.tolist()) == sorted(moved.tolist()) for f in found)
+    assert [len(f) for f in at[0.35]] == [len(f) for f in at[0.7]] == [len(moved)]
+    assert min(len(f) for f in at[1.0]) < len(moved) and len(at[1.0]) > len(at[0.7])
+    for wrong in (0.0, 1.5):
+        with pytest.raises(ValueError, match="seam_share must be in"):
+            ConflictScorer(seam_share=wrong)

@@ -198,7 +198,7 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
     session 25, **off by default**: :meth:`ConflictScorer.repaired`): where step 9 finds
     breaks, each stretch of the capture order (taken as a ring) from a break to the next
     *seam* on either side -- two photos taken one after the other that are no candidate
-    pair, a pair removed, or one the model carries under :data:`SEAM_SHARE` (0.7) of --
+    pair, a pair removed, or one the model carries under ``seam_share`` (0.7) of --
     shorter than half the model is one attempt (at most ``max_retries``): a fresh private
     copy without every pair between the stretch and the rest of its model but the two of
     photos taken one after the other at its ends (true, as step 9 says), mapped. The
@@ -249,7 +249,7 @@ KEEP_THRESHOLD = 0.8  # the pipeline's default tau: a round sets aside what it w
 LEVEL_Z = 12.0  # step 3: standard errors a split's conflict must stand above its search's level
 BREAK_INLIERS = 100  # step 4: inliers of two photos taken one after the other that make a break
 # Step 10: a pair of photos taken one after the other that the model carries less of than this
-# ends a stretch beside a break (measured at 0.7 only: step 10 is off by default).
+# ends a stretch beside a break (the default of ``seam_share``).
 SEAM_SHARE = 0.7
 MIN_ERROR = 1e-3  # a standard error below this (pairs that all agree) counts as this
 
@@ -307,7 +307,7 @@ class ConflictScorer:
     capture breaks (:meth:`break_splits`, session 23; the default since session 24); both
     also name step 9's warning of the breaks the last model leaves (:meth:`breaks_left`);
     ``repair_breaks`` (False): step 10's mapping again without what holds a stretch beside
-    such a break (:meth:`repaired`, session 25).
+    such a break (:meth:`repaired`, session 25), up to a seam (``seam_share``, 0.7).
     ``num_threads`` is pycolmap's for the mappings: 1 (the default) gives the same scores on
     every run; pycolmap's multi-threaded mapper does not (-1: all cores).
     """
@@ -345,6 +345,7 @@ class ConflictScorer:
         break_inliers: int | None = BREAK_INLIERS,
         break_share: float = 0.3,
         repair_breaks: bool = False,
+        seam_share: float = SEAM_SHARE,
     ):
         if not 0.0 < min_conflict < 1.0:
             raise ValueError(f"min_conflict must be in (0, 1), got {min_conflict}")
@@ -370,6 +371,8 @@ class ConflictScorer:
             raise ValueError(f"repair_breaks must be True or False, got {repair_breaks!r}")
         if not 0.0 < break_share < 1.0:
             raise ValueError(f"break_share must be in (0, 1), got {break_share}")
+        if not 0.0 < seam_share <= 1.0:
+            raise ValueError(f"seam_share must be in (0, 1], got {seam_share}")
         if bound_z is not None and bound_z <= 0:
             raise ValueError(f"bound_z must be > 0 (or None), got {bound_z}")
         if max_view_angle is not None and not 0.0 < max_view_angle <= 180.0:
@@ -398,6 +401,7 @@ class ConflictScorer:
         self.break_share = break_share
         # Step 10 (session 25, off by default): re-map the stretches beside step 9's breaks.
         self.repair_breaks = repair_breaks
+        self.seam_share = seam_share  # a consecutive pair carried less than this: a seam
         self.contradicted_share = contradicted_share
         self.pair_rule = pair_rule
         self.split_measure = split_measure
@@ -889,7 +893,7 @@ class ConflictScorer:
         """Step 10's candidates in one model (rows): for each break (step 9's, the capture
         order taken as a ring here), the stretch of photos on either side of it up to the
         next *seam* -- two photos taken one after the other that are no candidate pair, or a
-        pair removed (p below tau), or one the model carries under :data:`SEAM_SHARE` of --
+        pair removed (p below tau), or one the model carries under ``seam_share`` of --
         when it holds fewer than half the model's images. Each stretch once, in order."""
         if view.names is None or self.break_inliers is None:
             return []
@@ -915,7 +919,7 @@ class ConflictScorer:
         seams = [
             k
             for k in range(n)
-            if k not in place or p[place[k][0]] < KEEP_THRESHOLD or share[k] < SEAM_SHARE
+            if k not in place or p[place[k][0]] < KEEP_THRESHOLD or share[k] < self.seam_share
         ]  # (NaN: too few inliers on 3D points to tell, no seam)
         strong = {k for k in place if len(inliers.get(place[k][0], ())) >= self.break_inliers}
         found: list[np.ndarray] = []
