@@ -298,6 +298,12 @@ def scene_rows(demo: DemoScene, workdir: Path, scorers) -> list[dict]:
         row = {"run": scorer.name, **judge(demo, removed_by(scores.p_match), workdir)}
         if (left := getattr(scorer, "details", {}).get("breaks_left")) is not None:
             row["breaks left"] = len(left)  # step 9: where its last model may still be folded
+        if (repair := getattr(scorer, "details", {}).get("break_repair")) is not None:
+            # step 10 (only where step 9 found breaks): attempts mapped, and the one taken
+            taken = repair["taken"]
+            row["step 10"] = f"{len(repair['attempts'])} tried, " + (
+                "none taken" if taken is None else f"{repair['attempts'][taken]['pairs_cut']} cut"
+            )
         rows.append(row)
     return rows
 

@@ -105,11 +105,24 @@ def test_the_scene_rows_count_the_breaks_the_conflict_scorers_last_model_leaves(
 ):
     """``evaluate_dev_scenes.scene_rows`` prints, for the conflict scorer only, how many
     breaks its last model leaves (step 9's warning): none on the demo street it repairs; the
-    unfiltered and geometric rows have no such column."""
+    unfiltered and geometric rows have no such column. Where step 10 ran, how many stretches
+    it mapped again and the pairs cut by the one taken."""
     from xdg_filter.scorers.conflict import ConflictScorer
     from xdg_filter.scorers.geometric import GeometricScorer
 
-    rows = dev.scene_rows(demo_scene, tmp_path, (GeometricScorer(), ConflictScorer()))
-    assert [row["run"] for row in rows] == ["unfiltered", "geometric", "conflict"]
+    class Repaired(ConflictScorer):
+        """As if step 10 had mapped two stretches again and taken the second."""
+
+        def score(self, inputs):
+            scores = super().score(inputs)
+            attempt = {"pairs_cut": 7, "breaks_left": 0, "models": 1, "registered": 24}
+            self.details["break_repair"] = {"attempts": [attempt, attempt], "taken": 1}
+            return scores
+
+    scorers = (GeometricScorer(), ConflictScorer(), Repaired())
+    rows = dev.scene_rows(demo_scene, tmp_path, scorers)
+    assert [row["run"] for row in rows] == ["unfiltered", "geometric", "conflict", "conflict"]
     assert "breaks left" not in rows[0] and "breaks left" not in rows[1]
     assert rows[2]["breaks left"] == 0 and rows[2]["verdict"] == "correct"
+    assert "step 10" not in rows[2]  # no break: step 10 never ran
+    assert rows[3]["step 10"] == "2 tried, 7 cut"
