@@ -98,9 +98,9 @@ SENSITIVITY = {
     # settings at -/+50 %, and the rule off.
     "break_inliers": (100, 50, 150, None),
     "break_share": (0.3, 0.15, 0.45),
-    # Step 10 (session 25, off by default): the rule, and its seam's share at -50 % and at
-    # +50 % of its margin below 1.
-    "repair_breaks": (False, True),
+    # Step 10 (session 25, on since session 26): the rule off, and its seam's share at -50 %
+    # and at +50 % of its margin below 1.
+    "repair_breaks": (True, False),
     "seam_share": (0.7, 0.35, 0.85),
 }
 

@@ -79,7 +79,8 @@ scorer_option = shared(
     show_default=True,
     help="auto: --scores files when given, else XDG when its weights are found, else the "
     "weight-free conflict scorer (maps a private copy of the database once a round, until a "
-    "round removes nothing or after six, and cuts groups of images that contradict each "
+    "round removes nothing or after six, cuts groups of images that contradict each other, "
+    "and maps again where its last model still puts apart two photos taken one after the "
     "other), or past "
     f"{CONFLICT_MAX_IMAGES} images the geometric one. geometric: the match graph only, no "
     "mapping. conflict: always maps. file: reads --scores.",

@@ -74,24 +74,24 @@ def test_vary_is_only_read_with_sensitivity_and_only_for_a_setting_of_its_table(
 
 
 def test_the_grid_varies_each_setting_away_from_its_base_and_every_cell_builds_a_scorer(dev):
-    """sensitivity_cells: each value but the base's, one setting at a time; a rule switched on
-    for the whole grid (``--conflict-setting repair_breaks=True``) gets its "off" cell and
-    every other cell keeps it on."""
+    """sensitivity_cells: each value but the base's, one setting at a time; a rule switched
+    off for the whole grid (``--conflict-setting repair_breaks=False``, as session 24's grid
+    was run) gets its "on" cell and every other cell keeps it off."""
     cells = dict(dev.sensitivity_cells({}))
     assert "min_conflict=0.2" in cells and "min_conflict=0.4" not in cells
-    assert cells["repair_breaks=True"] == {"repair_breaks": True}
+    assert cells["repair_breaks=False"] == {"repair_breaks": False}
     assert cells["seam_share=0.35"] == {"seam_share": 0.35}
     assert cells["break_inliers=None"] == {"break_inliers": None}
     assert len(cells) == sum(len(values) - 1 for values in dev.SENSITIVITY.values())
-    on = dict(dev.sensitivity_cells({"repair_breaks": True}))
-    assert on["repair_breaks=False"] == {"repair_breaks": False}
-    assert "repair_breaks=True" not in on and len(on) == len(cells)
+    off = dict(dev.sensitivity_cells({"repair_breaks": False}))
+    assert off["repair_breaks=True"] == {"repair_breaks": True}
+    assert "repair_breaks=False" not in off and len(off) == len(cells)
     assert all(
-        settings.get("repair_breaks", True)
-        for label, settings in on.items()
+        settings["repair_breaks"] is False
+        for label, settings in off.items()
         if not label.startswith("repair_breaks=")
     )
-    for settings in (*cells.values(), *on.values()):
+    for settings in (*cells.values(), *off.values()):
         dev.ConflictScorer(**settings)  # a value out of range raises here
     assert [label for label, _ in dev.sensitivity_cells({}, ["seam_share"])] == [
         "seam_share=0.35",

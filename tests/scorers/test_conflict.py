@@ -1045,7 +1045,9 @@ def test_step_8_leaves_the_pairs_of_an_image_the_last_round_found_misplaced(
     by_id = [(pid, int(view.image_ids[a]), int(view.image_ids[b])) for pid, a, b in pairs]
     true_share = {q.pair_id: q.true_inlier_ratio for q in turntable.pairs}
     mine = [x[0] for x in by_id if int(view.image_ids[moved]) in (x[1], x[2])]
-    scorer = ConflictScorer(min_conflict=0.99, max_rounds=1)  # no split, no second mapping
+    # No split, no second mapping; step 8 alone (step 10 would map the image's stretch again
+    # and cut its pairs to the rest; step 10's tests are below).
+    scorer = ConflictScorer(min_conflict=0.99, max_rounds=1, repair_breaks=False)
     p, details = scorer.score_rounds(
         turntable.database_path, None, by_id, inliers, first=([view], 0.0)
     )
@@ -1644,7 +1646,7 @@ class _LeavesBreaks(ConflictScorer):
     """The conflict scorer whose last model leaves ``count`` breaks (step 9 as given)."""
 
     def __init__(self, count: int):
-        super().__init__()
+        super().__init__(repair_breaks=False)  # step 9 alone: step 10 would act on them
         self.count = count
 
     def breaks_left(self, views, pairs, inliers):
@@ -1771,6 +1773,28 @@ def _evidence(details: dict) -> str:
     return looked_at(
         {**details, "rounds": rounds, "pairs_judged": 0, "pairs_not_judged_kept": 0}, 0
     )
+
+
+def test_the_evidence_line_names_step_10_only_where_it_mapped_a_stretch():
+    """A break with no stretch to map again (each as long as half the model, or no seam
+    beside it) leaves step 10's record empty: the evidence line does not speak of it; one
+    attempt mapped, and one taken, are counted."""
+    assert "beside a break" not in _evidence(
+        {"mapping_seconds": 3.0, "mappings": 2, "break_repair": {"attempts": [], "taken": None}}
+    )
+    attempt = {"pairs_cut": 9, "breaks_left": 0, "models": 1, "registered": 32}
+    tried = _evidence(
+        {
+            "mapping_seconds": 3.0,
+            "mappings": 2,
+            "break_repair": {"attempts": [attempt], "taken": None},
+        }
+    )
+    assert "1 stretch(es) beside a break mapped again" in tried and "taken" not in tried
+    taken = _evidence(
+        {"mapping_seconds": 3.0, "mappings": 2, "break_repair": {"attempts": [attempt], "taken": 0}}
+    )
+    assert "one taken (9 pairs cut)" in taken
 
 
 @pytest.mark.slow

@@ -192,22 +192,24 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    212 rendered scenes (session 25: the README's scene table and street 3-7): left by 25 of
    the 27 that stay folded or split, and by 2 of the 185 repaired (duplicates 11 and 33: the
    mapping after the edit is correct, though the scorer's own last model puts those two
-   photos apart). The summary names the pairs, the JSON lists them (``breaks_left``); step
-   10, when asked, acts on them.
+   photos apart). With step 10 on (the default since session 26), 12 of the 16 that stay
+   folded or split and 3 of the 196 repaired. The summary names the pairs, the JSON lists
+   them (``breaks_left``); step 10 acts on them, and step 9 then looks at its model.
 10. **Mapping again without what holds a stretch beside a break** (``repair_breaks``,
-    session 25, **off by default**: :meth:`ConflictScorer.repaired`): where step 9 finds
-    breaks, each stretch of the capture order (taken as a ring) from a break to the next
-    *seam* on either side -- two photos taken one after the other that are no candidate
-    pair, a pair removed, or one the model carries under ``seam_share`` (0.7) of --
-    shorter than half the model is one attempt (at most ``max_retries``): a fresh private
-    copy without every pair between the stretch and the rest of its model but the two of
-    photos taken one after the other at its ends (true, as step 9 says), mapped. The
+    session 25, on by default since session 26: :meth:`ConflictScorer.repaired`): where
+    step 9 finds breaks, each stretch of the capture order (taken as a ring) from a break
+    to the next *seam* on either side -- two photos taken one after the other that are no
+    candidate pair, a pair removed, or one the model carries under ``seam_share`` (0.7) of
+    -- shorter than half the model is one attempt (at most ``max_retries``): a fresh
+    private copy without every pair between the stretch and the rest of its model but the
+    two of photos taken one after the other at its ends (true, as step 9 says), mapped. The
     attempt whose models leave the fewest breaks is taken if they are fewer than before, in
     no more models, registering no fewer images (:func:`repairs`); its cut pairs get
     p = 0, its two end pairs p = 1. Step 9's detector is the test: a fold leaves breaks,
     a correct model almost never does, so an attempt that removes them put the stretch
     where its neighbours are. It only runs where step 9 found breaks (2 of the 185 rendered
-    scenes repaired without it); measured in README, Session 25.
+    scenes repaired without it); it repairs 11 of the 27 folds there (README, Sessions 25
+    and 26; the sensitivity grid holds with it on, ``seam_share`` 0.35 / 0.85 alike).
 
 No dense image x image array: edges, tree and conflicts live on the candidate pairs.
 """
@@ -306,8 +308,9 @@ class ConflictScorer:
     ``break_inliers`` (100; None: off) and ``break_share`` (0.3): step 4's stretch between two
     capture breaks (:meth:`break_splits`, session 23; the default since session 24); both
     also name step 9's warning of the breaks the last model leaves (:meth:`breaks_left`);
-    ``repair_breaks`` (False): step 10's mapping again without what holds a stretch beside
-    such a break (:meth:`repaired`, session 25), up to a seam (``seam_share``, 0.7).
+    ``repair_breaks`` (True since session 26; False: off): step 10's mapping again without
+    what holds a stretch beside such a break (:meth:`repaired`, session 25), up to a seam
+    (``seam_share``, 0.7).
     ``num_threads`` is pycolmap's for the mappings: 1 (the default) gives the same scores on
     every run; pycolmap's multi-threaded mapper does not (-1: all cores).
     """
@@ -344,7 +347,7 @@ class ConflictScorer:
         rejoin: bool = True,
         break_inliers: int | None = BREAK_INLIERS,
         break_share: float = 0.3,
-        repair_breaks: bool = False,
+        repair_breaks: bool = True,
         seam_share: float = SEAM_SHARE,
     ):
         if not 0.0 < min_conflict < 1.0:
@@ -399,7 +402,8 @@ class ConflictScorer:
         # None (off), or the fewest inliers of a break.
         self.break_inliers = break_inliers
         self.break_share = break_share
-        # Step 10 (session 25, off by default): re-map the stretches beside step 9's breaks.
+        # Step 10 (session 25; on by default since session 26): re-map the stretches beside
+        # step 9's breaks.
         self.repair_breaks = repair_breaks
         self.seam_share = seam_share  # a consecutive pair carried less than this: a seam
         self.contradicted_share = contradicted_share
@@ -1359,9 +1363,9 @@ def breaks_left_warning(left: list[dict]) -> str:
     return (
         f"the conflict scorer's last model still puts apart {len(left)} pair(s) of photos taken "
         f"one after the other that match strongly: {shown}{more}. The model may still be "
-        "folded there (on 212 rendered scenes such a pair was left by 25 of the 27 that stayed "
-        "folded or split and by 2 of the 185 repaired): check those photos in the model "
-        "before trusting it"
+        "folded there (on 212 rendered scenes, after mapping again beside each such pair, one "
+        "was left by 12 of the 16 that stayed folded or split and by 3 of the 196 repaired): "
+        "check those photos in the model before trusting it"
     )
 
 
@@ -1408,7 +1412,7 @@ def looked_at(details: dict, num_pairs: int) -> str:
                 if repair["taken"] is None
                 else f", one taken ({repair['attempts'][repair['taken']]['pairs_cut']} pairs cut)"
             )
-            if (repair := details.get("break_repair"))
+            if (repair := details.get("break_repair")) and repair["attempts"]
             else ""
         )
         + (
