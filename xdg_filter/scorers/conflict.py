@@ -208,8 +208,9 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
     p = 0, its two end pairs p = 1. Step 9's detector is the test: a fold leaves breaks,
     a correct model almost never does, so an attempt that removes them put the stretch
     where its neighbours are. It only runs where step 9 found breaks (2 of the 185 rendered
-    scenes repaired without it); it repairs 11 of the 27 folds there (README, Sessions 25
-    and 26; the sensitivity grid holds with it on, ``seam_share`` 0.35 / 0.85 alike).
+    scenes repaired without it); it repairs 11 of the 25 folds that leave one (README,
+    Sessions 25 and 26; the sensitivity grid holds with it on, ``seam_share`` 0.35 / 0.85
+    alike).
 
 No dense image x image array: edges, tree and conflicts live on the candidate pairs.
 """
