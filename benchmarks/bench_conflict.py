@@ -12,7 +12,8 @@ view, every image paired with its next ``pairs / images`` images, inliers = the 
 shares. No fold: every candidate split is evaluated and none is taken (the search is the cost;
 a taken split only adds a search on each side), then step 8 (each pair's inliers carried
 through the model: every pair agrees with it here, so none is contradicted) and step 9 (the
-breaks the last model leaves: none here), and apart from
+breaks the last model leaves: none here, so step 10, which maps again only beside such a break,
+costs nothing), and apart from
 the score, step 6's check of a split against the next mapping (here the same view) for two
 splits: the walk's halves and its even and odd images (half of all pairs across). Each size runs in
 a fresh process, so its peak memory (ru_maxrss) is its own; a tenth-size run in the same call
