@@ -849,11 +849,12 @@ class ConflictScorer:
 
         before = (len(details["breaks_left"]), len(views), sum(v.num_images for v in views))
         removed = {pid for pid, v in p.items() if v < KEEP_THRESHOLD}
-        trials = []
-        for view in views:
-            for stretch in self.repair_stretches(view, pairs, inliers, p):
-                trials.append(stretch_cut(view, stretch, pairs))
-        trials = trials[: self.max_retries]
+        stretches = [
+            (view, stretch)
+            for view in views
+            for stretch in self.repair_stretches(view, pairs, inliers, p)
+        ][: self.max_retries]
+        trials = [stretch_cut(view, stretch, pairs) for view, stretch in stretches]
         num_images = sum(v.num_images for v in views)  # for the progress bar
         record, best = [], None
         with tempfile.TemporaryDirectory(prefix="xdg-conflict-repair-") as scratch:
@@ -903,9 +904,7 @@ class ConflictScorer:
         if view.names is None or self.break_inliers is None:
             return []
         n = view.num_images
-        order = capture_order(list(view.names))
-        position = np.empty(n, dtype=np.int64)
-        position[order] = np.arange(n)
+        order, position = capture_places(view)
         place = {}  # place k of the ring: the photos order[k], order[k + 1 mod n]
         for pid, a, b in pairs_inside(view, pairs):
             low, high = sorted((int(position[a]), int(position[b])))
@@ -1313,13 +1312,19 @@ def pairs_inside(view: ModelView, pairs) -> list[tuple[int, int, int]]:
     return [(pid, row[a], row[b]) for pid, a, b in pairs if a in row and b in row]
 
 
+def capture_places(view: ModelView) -> tuple[np.ndarray, np.ndarray]:
+    """The capture order of ``view``'s images (rows, by name) and each row's place in it."""
+    order = capture_order(list(view.names))
+    position = np.empty(view.num_images, dtype=np.int64)
+    position[order] = np.arange(len(order))
+    return order, position
+
+
 def consecutive_pairs(view: ModelView, edges: np.ndarray, strength, min_inliers: int):
     """((capture order, each row's place in it), indices of the ``edges`` between two photos
     taken one after the other -- next to each other in the capture order of the names, not
     cyclic -- with at least ``min_inliers`` inliers (``strength``: each edge's))."""
-    order = capture_order(list(view.names))
-    position = np.empty(view.num_images, dtype=np.int64)
-    position[order] = np.arange(len(order))
+    order, position = capture_places(view)
     if len(edges) == 0:
         return (order, position), np.zeros(0, dtype=np.int64)
     step = np.abs(position[edges[:, 0]] - position[edges[:, 1]])
@@ -1331,9 +1336,7 @@ def stretch_cut(view: ModelView, stretch: np.ndarray, pairs) -> tuple[list, set,
     the candidate pairs between it and the rest of the model to set aside, and the pairs of
     photos taken one after the other (the capture order as a ring) among them, which stay."""
     n = view.num_images
-    order = capture_order(list(view.names))
-    position = np.empty(n, dtype=np.int64)
-    position[order] = np.arange(n)
+    _, position = capture_places(view)
     inside = np.zeros(n, dtype=bool)
     inside[stretch] = True
     cut, ends = set(), set()
