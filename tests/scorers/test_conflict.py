@@ -30,6 +30,7 @@ from xdg_filter.scorers.conflict import (
     stretch_cut,
     tree_side,
 )
+from xdg_filter.scorers.consistency import transferred_shares
 from xdg_filter.scorers.model_view import ModelView
 from xdg_filter.scorers.splits import (
     candidate_sides,
@@ -1737,13 +1738,14 @@ def _stamped_copy(turntable, tmp_path):
 
 
 @pytest.mark.slow
-def test_a_mapping_without_the_pairs_that_hold_the_stretch_is_taken_when_it_leaves_fewer_breaks(
+def test_a_mapping_without_the_pairs_that_hold_the_stretch_is_taken_when_it_carries_more(
     turntable, turntable_known, tmp_path
 ):
     """Step 10 on real mappings: with the stretch's pairs to the rest set aside but its two end
-    pairs, pycolmap maps it at its place, the two breaks are gone, and the attempt is taken:
-    its cut pairs get p = 0, its end pairs p = 1, and the models it returns leave no break.
-    The user's database is only read."""
+    pairs (both breaks), pycolmap maps it at its place, the two breaks are gone, the model
+    carries more of the consecutive photos' inliers, and the attempt is taken: its cut pairs
+    get p = 0, its end pairs p = 1, and the models it returns leave no break. The user's
+    database is only read."""
     view, pairs, inliers, p, _, moved = _moved_stretch_state(turntable, turntable_known)
     database, stamp = _stamped_copy(turntable, tmp_path)
     digest = hashlib.sha256(database.read_bytes()).hexdigest()
@@ -1758,8 +1760,11 @@ def test_a_mapping_without_the_pairs_that_hold_the_stretch_is_taken_when_it_leav
     record = details["break_repair"]
     taken = record["attempts"][record["taken"]]
     assert taken["breaks_left"] == 0 and taken["models"] == 1 and taken["registered"] == 32
+    assert taken["carried"] > record["carried_before"]
+    assert taken["carried"] == max(a["carried"] for a in record["attempts"])
     _, cut, ends = stretch_cut(view, np.sort(moved), pairs)
     if taken["images"][2] == len(moved):  # the moved stretch itself (another may do as well)
+        assert taken["ends_kept"] == len(ends) == 2  # both ends are breaks: both stay
         assert all(p[pid] == 0.0 for pid in cut) and all(p[pid] == 1.0 for pid in ends)
     assert details["mappings"] == 1 + len(record["attempts"])
     assert hashlib.sha256(database.read_bytes()).hexdigest() == digest
@@ -1797,40 +1802,61 @@ def test_the_evidence_line_names_step_10_only_where_it_mapped_a_stretch():
     assert "one taken (9 pairs cut)" in taken
 
 
+class _StartsAhead(ConflictScorer):
+    """The conflict scorer told that the model step 10 starts from carries ``ahead`` more
+    inliers of consecutive photos than it does."""
+
+    def __init__(self, start, ahead: float):
+        super().__init__(repair_breaks=True)
+        self.start, self.ahead = start, ahead
+
+    def consecutive_carried(self, views, pairs, inliers):
+        carried = super().consecutive_carried(views, pairs, inliers)
+        return carried + self.ahead if views is self.start else carried
+
+
 @pytest.mark.slow
-def test_no_attempt_is_taken_that_leaves_no_fewer_breaks_than_before(
+def test_no_attempt_is_taken_that_carries_no_more_than_the_model_before(
     turntable, turntable_known, tmp_path
 ):
-    """The same attempts, told that the model they start from left no break: none leaves
-    fewer, so none is taken and p is as it was (each attempt is still recorded)."""
+    """The same attempts, told that the model they start from carries more of the consecutive
+    photos' inliers than any of them: none is taken and p is as it was (each attempt is still
+    recorded); told it leaves no break, none that leaves one is taken either."""
     view, pairs, inliers, p, _, _ = _moved_stretch_state(turntable, turntable_known)
     database, stamp = _stamped_copy(turntable, tmp_path)
-    scorer = ConflictScorer(repair_breaks=True)
-    details = {"breaks_left": [], "mapping_seconds": 0.0, "mappings": 1}
+    views = [view]
+    scorer = _StartsAhead(views, 1e9)
+    details = {"breaks_left": scorer.breaks_left(views, pairs, inliers)}
+    details.update(mapping_seconds=0.0, mappings=1)
     before = dict(p)
     assert (
-        scorer.repaired(database, turntable.image_path, pairs, inliers, p, [view], stamp, details)
+        scorer.repaired(database, turntable.image_path, pairs, inliers, p, views, stamp, details)
         is None
     )
     assert p == before and details["break_repair"]["taken"] is None
-    assert details["break_repair"]["attempts"]
+    record = details["break_repair"]
+    assert record["attempts"] and record["carried_before"] > max(
+        a["carried"] for a in record["attempts"]
+    )
 
 
 @pytest.mark.parametrize(
     "after, taken",
     [
-        ((0, 1, 40), True),
-        ((1, 1, 40), True),
-        ((2, 1, 40), False),  # as many breaks
-        ((0, 2, 40), False),  # a model more
-        ((0, 1, 33), False),  # a stretch left unregistered (or in a model under 10 images)
-        ((0, 1, 41), True),
+        ((0, 1, 40, 9000.0), True),
+        ((2, 1, 40, 9000.0), True),  # as many breaks, but it carries more
+        ((3, 1, 40, 9000.0), False),  # a break more
+        ((0, 1, 40, 8000.0), False),  # it carries as much
+        ((0, 1, 40, 7000.0), False),  # it carries less
+        ((0, 2, 40, 9000.0), False),  # a model more
+        ((0, 1, 33, 9000.0), False),  # a stretch left unregistered (or in a model under 10 images)
+        ((0, 1, 41, 9000.0), True),
     ],
 )
-def test_an_attempt_is_taken_only_with_fewer_breaks_no_more_models_and_no_fewer_images(
+def test_an_attempt_is_taken_only_carrying_more_with_no_more_breaks_models_or_fewer_images(
     after, taken
 ):
-    assert repairs((2, 1, 40), after) is taken
+    assert repairs((2, 1, 40, 8000.0), after) is taken
 
 
 def test_step_10_refuses_a_database_another_process_wrote_to_meanwhile(
@@ -1902,3 +1928,53 @@ def test_a_seam_share_ends_the_stretches_where_the_model_carries_less_of_a_pair(
     for wrong in (0.0, 1.5):
         with pytest.raises(ValueError, match="seam_share must be in"):
             ConflictScorer(seam_share=wrong)
+
+
+def test_only_the_end_pairs_that_are_breaks_stay_in_a_stretchs_attempt(turntable, turntable_known):
+    """Step 10 keeps, of the consecutive pairs at a stretch's ends, only those the model carries
+    under ``break_share`` of (the breaks, true by step 9); an end the model carries more of is
+    cut with the stretch's other pairs to the rest. The moved stretch lies between two breaks:
+    both stay. At seam share 1.0 the shorter stretches beside a break end at a pair the model
+    carries: that end is cut, the break stays."""
+    view, pairs, inliers, p, _, moved = _moved_stretch_state(turntable, turntable_known)
+    breaks = {b["pair_id"] for b in ConflictScorer().breaks_left([view], pairs, inliers)}
+    scorer = ConflictScorer(repair_breaks=True, seam_share=1.0)
+    names, cut, ends = scorer.stretch_attempt(view, np.sort(moved), pairs, inliers)
+    assert (names, cut, ends) == stretch_cut(view, np.sort(moved), pairs)
+    assert ends == breaks and len(ends) == 2
+    shorter = [f for f in scorer.repair_stretches(view, pairs, inliers, p) if len(f) < len(moved)]
+    assert shorter
+    for stretch in shorter:
+        _, every_cut, every_end = stretch_cut(view, stretch, pairs)
+        _, cut, ends = scorer.stretch_attempt(view, stretch, pairs, inliers)
+        assert ends == every_end & breaks and len(ends) == 1  # the break beside it
+        assert cut == every_cut | (every_end - breaks) and not cut & ends
+
+
+def test_the_consecutive_photos_carried_are_more_in_the_correct_model(turntable, turntable_known):
+    """Step 10's measure: the inliers of consecutive photos' pairs that a model carries, summed
+    over its candidate pairs of photos taken one after the other. The correct model carries
+    what the model with a stretch moved to its twin's place leaves apart at the stretch's two
+    breaks; the sum is each pair's inliers times its transferred share. Nothing without a
+    transfer (``transfer_error=None``) or without names (no capture order)."""
+    view, pairs, inliers, _, order, _ = _moved_stretch_state(turntable, turntable_known)
+    correct = ModelView.from_reconstruction(turntable_known)
+    scorer = ConflictScorer()
+    moved, right = (scorer.consecutive_carried([v], pairs, inliers) for v in (view, correct))
+    breaks = scorer.breaks_left([view], pairs, inliers)
+    assert right - moved > 0.5 * sum(b["inliers"] for b in breaks) > 0
+    position = {int(r): k for k, r in enumerate(order.tolist())}
+    row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
+    steps = [
+        (pid, row[a], row[b])
+        for pid, a, b in pairs
+        if a in row and b in row and abs(position[row[a]] - position[row[b]]) == 1
+    ]
+    shares = transferred_shares(
+        view, np.array([e[1:] for e in steps]), [inliers[e[0]] for e in steps]
+    )
+    counts = np.array([len(inliers[e[0]]) for e in steps])
+    assert moved == pytest.approx(np.nansum(counts * shares))
+    assert ConflictScorer(transfer_error=None).consecutive_carried([view], pairs, inliers) == 0
+    view.names = None
+    assert scorer.consecutive_carried([view], pairs, inliers) == 0

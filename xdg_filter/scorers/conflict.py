@@ -202,15 +202,20 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
     candidate pair, a pair removed, or one the model carries under ``seam_share`` (0.7) of
     -- shorter than half the model is one attempt (at most ``max_retries``): a fresh
     private copy without every pair between the stretch and the rest of its model but the
-    two of photos taken one after the other at its ends (true, as step 9 says), mapped. The
-    attempt whose models leave the fewest breaks is taken if they are fewer than before, in
-    no more models, registering no fewer images (:func:`repairs`); its cut pairs get
-    p = 0, its two end pairs p = 1. Step 9's detector is the test: a fold leaves breaks,
-    a correct model almost never does, so an attempt that removes them put the stretch
-    where its neighbours are. It only runs where step 9 found breaks (2 of the 185 rendered
-    scenes repaired without it); it repairs 11 of the 25 folds that leave one (README,
-    Sessions 25 and 26; the sensitivity grid holds with it on, ``seam_share`` 0.35 / 0.85
-    alike).
+    breaks at its ends (true, as step 9 says; :meth:`ConflictScorer.stretch_attempt`),
+    mapped. The attempt whose models carry the most inliers of photos taken one after the
+    other (:meth:`ConflictScorer.consecutive_carried`) is taken if they carry more than
+    the last model, leave no more breaks, in no more models, registering no fewer images
+    (:func:`repairs`); its cut pairs get p = 0, its end pairs p = 1. Consecutive photos
+    see the same place: a mapping that puts the stretch where its neighbours are carries
+    their inliers, a fold leaves them apart. Since session 27 the seam end of a stretch is
+    cut, not kept (where consecutive photos turn from one copy to the other, 35-60 % of
+    such a pair's inliers are true, and kept it folded the stretch again), and the attempt
+    is judged by what it carries, not by its count of breaks (a mapping that put the
+    stretch right could leave a mixed pair at its seam under ``break_share``, a break by
+    count). It only runs where step 9 found breaks (2 of the 185 rendered scenes repaired
+    without it); it repairs 18 of the 25 folds of the scene table that leave one (README,
+    Sessions 25-27).
 
 No dense image x image array: edges, tree and conflicts live on the candidate pairs.
 """
@@ -839,22 +844,31 @@ class ConflictScorer:
     def repaired(self, database, images, pairs, inliers, p, views, stamp, details):
         """Step 10 (``repair_breaks``): for each stretch beside a break of the last model
         (:meth:`repair_stretches`, at most ``max_retries`` of them), a fresh private copy
-        without every pair between the stretch and the rest of its model but the two of photos
-        taken one after the other at its ends, mapped. The attempt whose models leave the
-        fewest breaks (step 9) is taken if they are fewer than before, in no more models,
-        registering no fewer images: its cut pairs get p = 0, its end pairs p = 1 (updates
-        ``p`` in place), and its models are returned (None: no attempt taken)."""
+        without every pair between the stretch and the rest of its model but the breaks at its
+        ends (:meth:`stretch_attempt`), mapped. The attempt whose models carry the most of the
+        inliers of photos taken one after the other (:meth:`consecutive_carried`) is taken if
+        they carry more than the last model, leave no more breaks (step 9), in no more models,
+        registering no fewer images (:func:`repairs`): its cut pairs get p = 0, its end pairs
+        p = 1 (updates ``p`` in place), and its models are returned (None: no attempt
+        taken)."""
         from xdg_filter.colmap.mapping import copy_database
         from xdg_filter.colmap.sqlite_files import check_database_unchanged
 
-        before = (len(details["breaks_left"]), len(views), sum(v.num_images for v in views))
+        before = (
+            len(details["breaks_left"]),
+            len(views),
+            sum(v.num_images for v in views),
+            self.consecutive_carried(views, pairs, inliers),
+        )
         removed = {pid for pid, v in p.items() if v < KEEP_THRESHOLD}
         stretches = [
             (view, stretch)
             for view in views
             for stretch in self.repair_stretches(view, pairs, inliers, p)
         ][: self.max_retries]
-        trials = [stretch_cut(view, stretch, pairs) for view, stretch in stretches]
+        trials = [
+            self.stretch_attempt(view, stretch, pairs, inliers) for view, stretch in stretches
+        ]
         num_images = sum(v.num_images for v in views)  # for the progress bar
         record, best = [], None
         with tempfile.TemporaryDirectory(prefix="xdg-conflict-repair-") as scratch:
@@ -870,30 +884,66 @@ class ConflictScorer:
                 details["mapping_seconds"] += seconds
                 details["mappings"] += 1
                 after = [ModelView.from_reconstruction(m) for m in models]
-                left = len(self.breaks_left(after, pairs, inliers))
-                shape = (len(after), sum(v.num_images for v in after))
+                shape = (
+                    len(self.breaks_left(after, pairs, inliers)),
+                    len(after),
+                    sum(v.num_images for v in after),
+                    self.consecutive_carried(after, pairs, inliers),
+                )
                 record.append(
                     {
                         "images": [names[0], names[-1], len(names)],
                         "pairs_cut": len(cut),
-                        "breaks_left": left,
-                        "models": shape[0],
-                        "registered": shape[1],
+                        "ends_kept": len(ends),
+                        "breaks_left": shape[0],
+                        "models": shape[1],
+                        "registered": shape[2],
+                        "carried": round(shape[3], 1),
                     }
                 )
-                if repairs(before, (left, *shape)) and (
-                    best is None or left < record[best[0]]["breaks_left"]
-                ):
-                    best = (number, cut, ends, after)
-        details["break_repair"] = {"attempts": record, "taken": None if best is None else best[0]}
+                if repairs(before, shape) and (best is None or shape[3] > best[4]):
+                    best = (number, cut, ends, after, shape[3])
+        details["break_repair"] = {
+            "carried_before": round(before[3], 1),
+            "attempts": record,
+            "taken": None if best is None else best[0],
+        }
         if best is None:
             return None
-        _, cut, ends, after = best
+        _, cut, ends, after, _ = best
         for pid in cut:
             p[pid] = 0.0
         for pid in ends:
             p[pid] = 1.0
         return after
+
+    def stretch_attempt(self, view: ModelView, stretch: np.ndarray, pairs, inliers):
+        """Step 10's attempt for ``stretch`` (rows of ``view``): (its image names in capture
+        order, the candidate pairs between it and the rest of the model to set aside, those
+        among them that stay). Of the pairs of photos taken one after the other at its ends
+        (:func:`stretch_cut`), only those the model carries under ``break_share`` of stay: a
+        break, which step 9 found true. The other end is a seam, where the model carries
+        between that and ``seam_share`` of the pair: there consecutive photos often turn from
+        one copy to the other (on the duplicated scenes, 35-60 % of such a pair's inliers
+        true), and kept, it folds the stretch again (session 27)."""
+        names, cut, ends = stretch_cut(view, stretch, pairs)
+        if not ends:
+            return names, cut, ends
+        rows = {pid: (a, b) for pid, a, b in pairs_inside(view, pairs)}
+        listed = sorted(ends)
+        shares = transferred_shares(
+            view,
+            np.array([rows[pid] for pid in listed], dtype=np.int64),
+            [inliers.get(pid) for pid in listed],
+            self.transfer_error,
+        )
+        # (NaN: too few of its inliers on 3D points to tell; it stays, as step 9 keeps it)
+        carried = {
+            pid
+            for pid, share in zip(listed, shares.tolist(), strict=True)
+            if share >= self.break_share
+        }
+        return names, cut | carried, ends - carried
 
     def repair_stretches(self, view: ModelView, pairs, inliers, p) -> list[np.ndarray]:
         """Step 10's candidates in one model (rows): for each break (step 9's, the capture
@@ -949,6 +999,44 @@ class ConflictScorer:
         if self.break_inliers is None or self.transfer_error is None:
             return []
         found = []
+        for view, pid, a, b, count, share in self.consecutive_shares(
+            views, pairs, inliers, self.break_inliers
+        ):
+            if share < self.break_share:  # (NaN: too few inliers on 3D points, no break)
+                found.append(
+                    {
+                        "image1": view.names[a],
+                        "image2": view.names[b],
+                        "pair_id": pid,
+                        "inliers": count,
+                        "carried": round(share, 3),
+                    }
+                )
+        return sorted(found, key=lambda b: (-b["inliers"], b["pair_id"]))
+
+    def consecutive_carried(self, views: list[ModelView], pairs, inliers) -> float:
+        """Step 10's measure of a mapping: of every candidate pair of two photos taken one
+        after the other, in one of its models, the inliers the model carries (step 8's
+        transfer: inliers times the share; none where too few are on 3D points), summed.
+        Consecutive photos see the same place, so the model that places them where they were
+        carries most of them: a break (step 9) is such a pair it carries little of, and where a
+        pair turns from one copy to the other, the true model carries the true share of it and
+        a fold the rest. A count of breaks does not see a mapping that puts one stretch right
+        but leaves a break where such a mixed pair turns (duplicates 1, session 27)."""
+        if self.transfer_error is None:
+            return 0.0
+        return float(
+            sum(
+                count * share
+                for *_, count, share in self.consecutive_shares(views, pairs, inliers, 1)
+                if share == share  # (NaN: not judged)
+            )
+        )
+
+    def consecutive_shares(self, views: list[ModelView], pairs, inliers, min_inliers: int):
+        """(view, pair id, row taken first, row taken next, inliers, share the model carries)
+        for every candidate pair with at least ``min_inliers`` inliers of two photos taken one
+        after the other (capture order, not cyclic) inside one of ``views``' models."""
         for view in views:
             if view.names is None:
                 continue
@@ -959,7 +1047,7 @@ class ConflictScorer:
             counts = np.array(
                 [0 if (m := inliers.get(q)) is None else len(m) for q, _, _ in inside]
             )
-            (_, position), strong = consecutive_pairs(view, edges, counts, self.break_inliers)
+            (_, position), strong = consecutive_pairs(view, edges, counts, min_inliers)
             shares = transferred_shares(
                 view,
                 edges[strong],
@@ -967,18 +1055,8 @@ class ConflictScorer:
                 self.transfer_error,
             )
             for k, share in zip(strong.tolist(), shares.tolist(), strict=True):
-                if share < self.break_share:  # (NaN: too few inliers on 3D points, no break)
-                    a, b = sorted(edges[k].tolist(), key=lambda r: position[r])  # as taken
-                    found.append(
-                        {
-                            "image1": view.names[a],
-                            "image2": view.names[b],
-                            "pair_id": int(inside[k][0]),
-                            "inliers": int(counts[k]),
-                            "carried": round(float(share), 3),
-                        }
-                    )
-        return sorted(found, key=lambda b: (-b["inliers"], b["pair_id"]))
+                a, b = sorted(edges[k].tolist(), key=lambda r: position[r])  # as taken
+                yield view, int(inside[k][0]), a, b, int(counts[k]), float(share)
 
     def rejoined(self, views: list[ModelView], pairs, inliers, removed: dict) -> set[int]:
         """Step 8's guard: of the ``removed`` pairs (pair id -> transferred share), those that
@@ -1348,11 +1426,17 @@ def stretch_cut(view: ModelView, stretch: np.ndarray, pairs) -> tuple[list, set,
     return names, cut, ends
 
 
-def repairs(before: tuple[int, int, int], after: tuple[int, int, int]) -> bool:
-    """Whether step 10 takes an attempt: (breaks left, models, images registered) after it
-    against before -- fewer breaks, in no more models, registering no fewer images (a stretch
-    cut off into a model of its own, or left unregistered, is no repair)."""
-    return after[0] < before[0] and after[1] <= before[1] and after[2] >= before[2]
+def repairs(before: tuple[int, int, int, float], after: tuple[int, int, int, float]) -> bool:
+    """Whether step 10 can take an attempt: (breaks left, models, images registered, inliers
+    of consecutive photos carried) after it against before -- more carried, no more breaks,
+    in no more models, registering no fewer images (a stretch cut off into a model of its
+    own, or left unregistered, is no repair)."""
+    return (
+        after[3] > before[3]
+        and after[0] <= before[0]
+        and after[1] <= before[1]
+        and after[2] >= before[2]
+    )
 
 
 def breaks_left_warning(left: list[dict]) -> str:
