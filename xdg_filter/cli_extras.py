@@ -163,7 +163,7 @@ def not_repaired_hint(scene_name: str, known_answer: bool, folded_unfiltered: bo
         )
     if scene_name == "duplicates":
         return (
-            "a known limit on some seeds: the weight-free scorer repairs about three quarters of the "
-            "duplicated boxes (README, Status and limits)"
+            "a known limit on some seeds: the weight-free scorer repairs most duplicated boxes, "
+            "not all (README, Status and limits)"
         )
     return "please report this"

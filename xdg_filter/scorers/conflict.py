@@ -192,8 +192,9 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    212 rendered scenes (session 25: the README's scene table and street 3-7): left by 25 of
    the 27 that stay folded or split, and by 2 of the 185 repaired (duplicates 11 and 33: the
    mapping after the edit is correct, though the scorer's own last model puts those two
-   photos apart). With step 10 on (the default since session 26), 12 of the 16 that stay
-   folded or split and 3 of the 196 repaired. The summary names the pairs, the JSON lists
+   photos apart). With step 10 on (the default since session 26; its ends and its measure
+   session 27's), 4 of the 9 that stay folded or split and 4 of the 203 repaired (session
+   26's step 10: 12 of 16 and 3 of 196). The summary names the pairs, the JSON lists
    them (``breaks_left``); step 10 acts on them, and step 9 then looks at its model.
 10. **Mapping again without what holds a stretch beside a break** (``repair_breaks``,
     session 25, on by default since session 26: :meth:`ConflictScorer.repaired`): where
@@ -937,7 +938,7 @@ class ConflictScorer:
             [inliers.get(pid) for pid in listed],
             self.transfer_error,
         )
-        # (NaN: too few of its inliers on 3D points to tell; it stays, as step 9 keeps it)
+        # (NaN: too few of its inliers on 3D points to tell: it stays, as every end did before)
         carried = {
             pid
             for pid, share in zip(listed, shares.tolist(), strict=True)
@@ -1452,7 +1453,7 @@ def breaks_left_warning(left: list[dict]) -> str:
         f"the conflict scorer's last model still puts apart {len(left)} pair(s) of photos taken "
         f"one after the other that match strongly: {shown}{more}. The model may still be "
         "folded there (on 212 rendered scenes, after mapping again beside each such pair, one "
-        "was left by 12 of the 16 that stayed folded or split and by 3 of the 196 repaired): "
+        "was left by 4 of the 9 that stayed folded or split and by 4 of the 203 repaired): "
         "check those photos in the model before trusting it"
     )
 
