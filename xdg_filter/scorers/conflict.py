@@ -215,8 +215,8 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
     is judged by what it carries, not by its count of breaks (a mapping that put the
     stretch right could leave a mixed pair at its seam under ``break_share``, a break by
     count). It only runs where step 9 found breaks (2 of the 185 rendered scenes repaired
-    without it); it repairs 18 of the 25 folds of the scene table that leave one (README,
-    Sessions 25-27).
+    without it); it repairs 18 of the 25 folds of the scene table that leave one (the
+    README's scene table; docs/conflict-sessions.md, Sessions 25-27).
 
 No dense image x image array: edges, tree and conflicts live on the candidate pairs.
 """
