@@ -1821,7 +1821,7 @@ def test_no_attempt_is_taken_that_carries_no_more_than_the_model_before(
 ):
     """The same attempts, told that the model they start from carries more of the consecutive
     photos' inliers than any of them: none is taken and p is as it was (each attempt is still
-    recorded); told it leaves no break, none that leaves one is taken either."""
+    recorded, each carrying less than the model before)."""
     view, pairs, inliers, p, _, _ = _moved_stretch_state(turntable, turntable_known)
     database, stamp = _stamped_copy(turntable, tmp_path)
     views = [view]
