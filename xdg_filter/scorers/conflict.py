@@ -885,12 +885,8 @@ class ConflictScorer:
                 details["mapping_seconds"] += seconds
                 details["mappings"] += 1
                 after = [ModelView.from_reconstruction(m) for m in models]
-                shape = (
-                    len(self.breaks_left(after, pairs, inliers)),
-                    len(after),
-                    sum(v.num_images for v in after),
-                    self.consecutive_carried(after, pairs, inliers),
-                )
+                left, carried = self.breaks_and_carried(after, pairs, inliers, 1)
+                shape = (len(left), len(after), sum(v.num_images for v in after), carried)
                 record.append(
                     {
                         "images": [names[0], names[-1], len(names)],
@@ -999,21 +995,7 @@ class ConflictScorer:
         Largest first; none when ``break_inliers`` or ``transfer_error`` is None."""
         if self.break_inliers is None or self.transfer_error is None:
             return []
-        found = []
-        for view, pid, a, b, count, share in self.consecutive_shares(
-            views, pairs, inliers, self.break_inliers
-        ):
-            if share < self.break_share:  # (NaN: too few inliers on 3D points, no break)
-                found.append(
-                    {
-                        "image1": view.names[a],
-                        "image2": view.names[b],
-                        "pair_id": pid,
-                        "inliers": count,
-                        "carried": round(share, 3),
-                    }
-                )
-        return sorted(found, key=lambda b: (-b["inliers"], b["pair_id"]))
+        return self.breaks_and_carried(views, pairs, inliers, self.break_inliers)[0]
 
     def consecutive_carried(self, views: list[ModelView], pairs, inliers) -> float:
         """Step 10's measure of a mapping: of every candidate pair of two photos taken one
@@ -1026,13 +1008,30 @@ class ConflictScorer:
         but leaves a break where such a mixed pair turns (duplicates 1, session 27)."""
         if self.transfer_error is None:
             return 0.0
-        return float(
-            sum(
-                count * share
-                for *_, count, share in self.consecutive_shares(views, pairs, inliers, 1)
-                if share == share  # (NaN: not judged)
-            )
-        )
+        return self.breaks_and_carried(views, pairs, inliers, 1)[1]
+
+    def breaks_and_carried(self, views: list[ModelView], pairs, inliers, min_inliers: int):
+        """(step 9's breaks, largest first; the inliers carried of the consecutive pairs with
+        at least ``min_inliers``) of one mapping, from one transfer of its consecutive pairs:
+        step 10 judges each attempt by both, and each image's keypoints are read once."""
+        found, carried = [], 0.0
+        for view, pid, a, b, count, share in self.consecutive_shares(
+            views, pairs, inliers, min_inliers
+        ):
+            if share == share:  # (NaN: too few inliers on 3D points: not judged, no break)
+                carried += count * share
+            strong = self.break_inliers is not None and count >= self.break_inliers
+            if strong and share < self.break_share:
+                found.append(
+                    {
+                        "image1": view.names[a],
+                        "image2": view.names[b],
+                        "pair_id": pid,
+                        "inliers": count,
+                        "carried": round(share, 3),
+                    }
+                )
+        return sorted(found, key=lambda b: (-b["inliers"], b["pair_id"])), float(carried)
 
     def consecutive_shares(self, views: list[ModelView], pairs, inliers, min_inliers: int):
         """(view, pair id, row taken first, row taken next, inliers, share the model carries)
