@@ -286,6 +286,11 @@ def judge(demo: DemoScene, removed: list[int], workdir: Path) -> dict:
     }
 
 
+def carried(attempt: dict) -> float:
+    """What a step-10 attempt's models carry of the consecutive photos' inliers."""
+    return attempt["carried"]
+
+
 def removed_by(p_match: dict[int, float]) -> list[int]:
     return sorted(pid for pid, p in p_match.items() if p < THRESHOLD)
 
@@ -300,10 +305,16 @@ def scene_rows(demo: DemoScene, workdir: Path, scorers) -> list[dict]:
             row["breaks left"] = len(left)  # step 9: where its last model may still be folded
         if (repair := getattr(scorer, "details", {}).get("break_repair")) is not None:
             # step 10 (only where step 9 found breaks): attempts mapped, and the one taken
-            taken = repair["taken"]
-            row["step 10"] = f"{len(repair['attempts'])} tried, " + (
-                "none taken" if taken is None else f"{repair['attempts'][taken]['pairs_cut']} cut"
+            # and what the one taken (else the one carrying most) carries more than before
+            taken, attempts = repair["taken"], repair["attempts"]
+            row["step 10"] = f"{len(attempts)} tried, " + (
+                "none taken" if taken is None else f"{attempts[taken]['pairs_cut']} cut"
             )
+            if attempts:
+                shown = attempts[taken] if taken is not None else max(attempts, key=carried)
+                gain = shown["carried"] - repair["carried_before"]
+                most = "" if taken is not None else "the most "
+                row["step 10"] += f", {most}{gain:+.0f} carried (margin {repair['margin']:.0f})"
         rows.append(row)
     return rows
 

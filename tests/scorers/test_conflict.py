@@ -1840,6 +1840,65 @@ def test_no_attempt_is_taken_that_carries_no_more_than_the_model_before(
     )
 
 
+class _WideMargin(ConflictScorer):
+    """The conflict scorer with step 10's margin set to ``margin``."""
+
+    def __init__(self, margin: float):
+        super().__init__(repair_breaks=True)
+        self.margin = margin
+
+    def repair_margin(self):
+        return self.margin
+
+
+@pytest.mark.slow
+def test_no_attempt_is_taken_that_carries_more_by_no_more_than_the_margin(
+    turntable, turntable_known, tmp_path
+):
+    """The attempts of the moved stretch, which carry more than the model before (and are
+    taken at the default margin: the test above), with a margin wider than what any of them
+    gains: none is taken, p is as it was, and the record says the margin."""
+    view, pairs, inliers, p, _, _ = _moved_stretch_state(turntable, turntable_known)
+    database, stamp = _stamped_copy(turntable, tmp_path)
+    scorer = _WideMargin(1e6)
+    details = {"breaks_left": scorer.breaks_left([view], pairs, inliers)}
+    details.update(mapping_seconds=0.0, mappings=1)
+    before = dict(p)
+    assert (
+        scorer.repaired(database, turntable.image_path, pairs, inliers, p, [view], stamp, details)
+        is None
+    )
+    record = details["break_repair"]
+    assert p == before and record["taken"] is None and record["margin"] == 1e6
+    gained = max(a["carried"] for a in record["attempts"]) - record["carried_before"]
+    assert 0 < gained < 1e6  # taken without the margin
+
+
+def test_step_10s_margin_is_one_breaks_worth():
+    """What an attempt must carry more: ``break_inliers`` x (1 - ``break_share``), the least
+    that putting one break right carries more; 0 with breaks off."""
+    assert ConflictScorer().repair_margin() == pytest.approx(70.0)
+    assert ConflictScorer(break_inliers=150, break_share=0.45).repair_margin() == pytest.approx(
+        82.5
+    )
+    assert ConflictScorer(break_inliers=None).repair_margin() == 0.0
+
+
+@pytest.mark.parametrize(
+    "after, margin, taken",
+    [
+        ((0, 1, 40, 8071.0), 70.0, True),
+        ((2, 1, 40, 8069.0), 70.0, False),  # more, but by less than one break's worth
+        ((0, 1, 40, 8070.0), 70.0, False),  # by the margin exactly
+        ((0, 1, 40, 8001.0), 0.0, True),
+        ((0, 1, 40, 8001.0), -5.0, True),  # (a margin below 0 is none)
+        ((0, 1, 40, 7999.0), -5.0, False),
+    ],
+)
+def test_an_attempt_is_taken_only_carrying_more_than_the_margin_more(after, margin, taken):
+    assert repairs((2, 1, 40, 8000.0), after, margin) is taken
+
+
 @pytest.mark.parametrize(
     "after, taken",
     [

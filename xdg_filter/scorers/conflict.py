@@ -206,7 +206,9 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
     breaks at its ends (true, as step 9 says; :meth:`ConflictScorer.stretch_attempt`),
     mapped. The attempt whose models carry the most inliers of photos taken one after the
     other (:meth:`ConflictScorer.consecutive_carried`) is taken if they carry more than
-    the last model, leave no more breaks, in no more models, registering no fewer images
+    the last model -- by more than one break's worth, ``break_inliers`` x (1 -
+    ``break_share``), 70 at the defaults (:meth:`ConflictScorer.repair_margin`, session
+    28) -- leave no more breaks, in no more models, registering no fewer images
     (:func:`repairs`); its cut pairs get p = 0, its end pairs p = 1. Consecutive photos
     see the same place: a mapping that puts the stretch where its neighbours are carries
     their inliers, a fold leaves them apart. Since session 27 the seam end of a stretch is
@@ -848,7 +850,8 @@ class ConflictScorer:
         without every pair between the stretch and the rest of its model but the breaks at its
         ends (:meth:`stretch_attempt`), mapped. The attempt whose models carry the most of the
         inliers of photos taken one after the other (:meth:`consecutive_carried`) is taken if
-        they carry more than the last model, leave no more breaks (step 9), in no more models,
+        they carry more than the last model by more than :meth:`repair_margin`, leave no more
+        breaks (step 9), in no more models,
         registering no fewer images (:func:`repairs`): its cut pairs get p = 0, its end pairs
         p = 1 (updates ``p`` in place), and its models are returned (None: no attempt
         taken)."""
@@ -861,6 +864,7 @@ class ConflictScorer:
             sum(v.num_images for v in views),
             self.consecutive_carried(views, pairs, inliers),
         )
+        margin = self.repair_margin()
         removed = {pid for pid, v in p.items() if v < KEEP_THRESHOLD}
         stretches = [
             (view, stretch)
@@ -898,10 +902,11 @@ class ConflictScorer:
                         "carried": round(shape[3], 1),
                     }
                 )
-                if repairs(before, shape) and (best is None or shape[3] > best[4]):
+                if repairs(before, shape, margin) and (best is None or shape[3] > best[4]):
                     best = (number, cut, ends, after, shape[3])
         details["break_repair"] = {
             "carried_before": round(before[3], 1),
+            "margin": round(margin, 1),
             "attempts": record,
             "taken": None if best is None else best[0],
         }
@@ -913,6 +918,17 @@ class ConflictScorer:
         for pid in ends:
             p[pid] = 1.0
         return after
+
+    def repair_margin(self) -> float:
+        """How many more inliers of consecutive photos than the last model step 10's attempt
+        must carry: one break's worth, ``break_inliers`` x (1 - ``break_share``) -- what
+        putting right the weakest break there can be carries more at the least (70 at the
+        defaults). A mapping that carries less more than that has put no break right; it
+        moved a mixed pair's share (duplicates 16 at ``break_share`` 0.45 took one carrying
+        32 more, and folded; session 28). 0 when breaks are off."""
+        if self.break_inliers is None:
+            return 0.0
+        return self.break_inliers * (1.0 - self.break_share)
 
     def stretch_attempt(self, view: ModelView, stretch: np.ndarray, pairs, inliers):
         """Step 10's attempt for ``stretch`` (rows of ``view``): (its image names in capture
@@ -1426,13 +1442,16 @@ def stretch_cut(view: ModelView, stretch: np.ndarray, pairs) -> tuple[list, set,
     return names, cut, ends
 
 
-def repairs(before: tuple[int, int, int, float], after: tuple[int, int, int, float]) -> bool:
+def repairs(
+    before: tuple[int, int, int, float], after: tuple[int, int, int, float], margin: float = 0.0
+) -> bool:
     """Whether step 10 can take an attempt: (breaks left, models, images registered, inliers
-    of consecutive photos carried) after it against before -- more carried, no more breaks,
-    in no more models, registering no fewer images (a stretch cut off into a model of its
-    own, or left unregistered, is no repair)."""
+    of consecutive photos carried) after it against before -- more carried, by more than
+    ``margin`` (:meth:`ConflictScorer.repair_margin`), no more breaks, in no more models,
+    registering no fewer images (a stretch cut off into a model of its own, or left
+    unregistered, is no repair)."""
     return (
-        after[3] > before[3]
+        after[3] > before[3] + max(margin, 0.0)
         and after[0] <= before[0]
         and after[1] <= before[1]
         and after[2] >= before[2]
