@@ -286,6 +286,20 @@ def judge(demo: DemoScene, removed: list[int], workdir: Path) -> dict:
     }
 
 
+def repair_round(done: dict) -> str:
+    """One round of step 10 in the table: attempts mapped, the pairs cut by the one taken and
+    what it carries more than the models before (none taken: the most any attempt does)."""
+    taken, attempts = done["taken"], done["attempts"]
+    text = f"{len(attempts)} tried, " + (
+        "none taken" if taken is None else f"{attempts[taken]['pairs_cut']} cut"
+    )
+    if attempts:
+        shown = attempts[taken] if taken is not None else max(attempts, key=carried)
+        gain = shown["carried"] - done["carried_before"]
+        text += f", {'' if taken is not None else 'the most '}{gain:+.0f} carried"
+    return text
+
+
 def carried(attempt: dict) -> float:
     """What a step-10 attempt's models carry of the consecutive photos' inliers."""
     return attempt["carried"]
@@ -304,17 +318,9 @@ def scene_rows(demo: DemoScene, workdir: Path, scorers) -> list[dict]:
         if (left := getattr(scorer, "details", {}).get("breaks_left")) is not None:
             row["breaks left"] = len(left)  # step 9: where its last model may still be folded
         if (repair := getattr(scorer, "details", {}).get("break_repair")) is not None:
-            # step 10 (only where step 9 found breaks): attempts mapped, and the one taken
-            # and what the one taken (else the one carrying most) carries more than before
-            taken, attempts = repair["taken"], repair["attempts"]
-            row["step 10"] = f"{len(attempts)} tried, " + (
-                "none taken" if taken is None else f"{attempts[taken]['pairs_cut']} cut"
-            )
-            if attempts:
-                shown = attempts[taken] if taken is not None else max(attempts, key=carried)
-                gain = shown["carried"] - repair["carried_before"]
-                most = "" if taken is not None else "the most "
-                row["step 10"] += f", {most}{gain:+.0f} carried (margin {repair['margin']:.0f})"
+            # step 10 (only where step 9 found breaks): each round's attempts and the one taken
+            row["step 10"] = " | ".join(repair_round(r) for r in repair["rounds"]) or "0 tried"
+            row["step 10"] += f" (margin {repair['margin']:.0f})"
         rows.append(row)
     return rows
 
@@ -330,7 +336,7 @@ def sensitivity_row(demo: DemoScene, workdir: Path, base: dict, vary=None) -> di
         scorer = ConflictScorer(**settings)
         p, details = scorer.score_rounds(demo.database_path, demo.image_path, pairs, inliers, first)
         shown = judge(demo, removed_by(p), workdir)["verdict"]
-        if (details.get("break_repair") or {}).get("taken") is not None:
+        if any(r["taken"] is not None for r in details.get("break_repair", {}).get("rounds", [])):
             shown += " (step 10)"  # where step 10's mapping decided the cell
         return shown
 

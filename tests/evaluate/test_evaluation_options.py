@@ -107,33 +107,40 @@ def test_the_scene_rows_count_the_breaks_the_conflict_scorers_last_model_leaves(
     breaks its last model leaves (step 9's warning): none on the demo street it repairs; the
     unfiltered and geometric rows have no such column. Where step 10 ran, how many stretches
     it mapped again, the pairs cut by the one taken and how much more than the model before
-    it carries, against step 10's margin (none taken: the most any attempt carries more)."""
+    it carries, against step 10's margin (none taken: the most any attempt carries more),
+    for each of its rounds."""
     from xdg_filter.scorers.conflict import ConflictScorer
     from xdg_filter.scorers.geometric import GeometricScorer
 
     class Repaired(ConflictScorer):
-        """As if step 10 had mapped two stretches again and taken ``taken``."""
+        """As if step 10 had mapped two stretches again in each of ``taken``'s rounds and
+        taken the one it says in each."""
 
-        def __init__(self, taken):
+        def __init__(self, *taken):
             super().__init__()
             self.taken = taken
 
         def score(self, inputs):
             scores = super().score(inputs)
             attempt = {"pairs_cut": 7, "breaks_left": 0, "models": 1, "registered": 24}
+            attempts = [attempt | {"carried": 1020.0}, attempt | {"carried": 1104.6}]
             self.details["break_repair"] = {
-                "attempts": [attempt | {"carried": 1020.0}, attempt | {"carried": 1104.6}],
-                "taken": self.taken,
-                "carried_before": 1000.0,
                 "margin": 70.0,
+                "rounds": [
+                    {"carried_before": 1000.0, "attempts": attempts, "taken": taken}
+                    for taken in self.taken
+                ],
             }
             return scores
 
-    scorers = (GeometricScorer(), ConflictScorer(), Repaired(1), Repaired(None))
+    scorers = (GeometricScorer(), ConflictScorer(), Repaired(1), Repaired(None), Repaired(1, 0))
     rows = dev.scene_rows(demo_scene, tmp_path, scorers)
-    assert [row["run"] for row in rows] == ["unfiltered", "geometric"] + ["conflict"] * 3
+    assert [row["run"] for row in rows] == ["unfiltered", "geometric"] + ["conflict"] * 4
     assert "breaks left" not in rows[0] and "breaks left" not in rows[1]
     assert rows[2]["breaks left"] == 0 and rows[2]["verdict"] == "correct"
     assert "step 10" not in rows[2]  # no break: step 10 never ran
     assert rows[3]["step 10"] == "2 tried, 7 cut, +105 carried (margin 70)"
     assert rows[4]["step 10"] == "2 tried, none taken, the most +105 carried (margin 70)"
+    assert rows[5]["step 10"] == (
+        "2 tried, 7 cut, +105 carried | 2 tried, 7 cut, +20 carried (margin 70)"
+    )

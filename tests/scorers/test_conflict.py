@@ -1744,8 +1744,8 @@ def test_a_mapping_without_the_pairs_that_hold_the_stretch_is_taken_when_it_carr
     """Step 10 on real mappings: with the stretch's pairs to the rest set aside but its two end
     pairs (both breaks), pycolmap maps it at its place, the two breaks are gone, the model
     carries more of the consecutive photos' inliers, and the attempt is taken: its cut pairs
-    get p = 0, its end pairs p = 1, and the models it returns leave no break. The user's
-    database is only read."""
+    get p = 0, its end pairs p = 1, and the models it returns leave no break (so step 10
+    maps no round more). The user's database is only read."""
     view, pairs, inliers, p, _, moved = _moved_stretch_state(turntable, turntable_known)
     database, stamp = _stamped_copy(turntable, tmp_path)
     digest = hashlib.sha256(database.read_bytes()).hexdigest()
@@ -1753,11 +1753,12 @@ def test_a_mapping_without_the_pairs_that_hold_the_stretch_is_taken_when_it_carr
     details = {"breaks_left": scorer.breaks_left([view], pairs, inliers)}
     details.update(mapping_seconds=0.0, mappings=1)
     assert len(details["breaks_left"]) == 2
-    after = scorer.repaired(
+    after = scorer.repair_rounds(
         database, turntable.image_path, pairs, inliers, p, [view], stamp, details
     )
-    assert after is not None and scorer.breaks_left(after, pairs, inliers) == []
-    record = details["break_repair"]
+    assert after[0] is not view and scorer.breaks_left(after, pairs, inliers) == []
+    assert details["breaks_left"] == [] and len(details["break_repair"]["rounds"]) == 1
+    record = details["break_repair"]["rounds"][0]  # no break left: no round more
     taken = record["attempts"][record["taken"]]
     assert taken["breaks_left"] == 0 and taken["models"] == 1 and taken["registered"] == 32
     assert taken["carried"] > record["carried_before"]
@@ -1780,26 +1781,98 @@ def _evidence(details: dict) -> str:
     )
 
 
+def _repair(*rounds) -> dict:
+    """Step 10's record of ``rounds``: (attempts, the one taken or None) each."""
+    return {
+        "mapping_seconds": 3.0,
+        "mappings": 2,
+        "break_repair": {
+            "margin": 70.0,
+            "rounds": [
+                {"carried_before": 0.0, "attempts": attempts, "taken": taken}
+                for attempts, taken in rounds
+            ],
+        },
+    }
+
+
 def test_the_evidence_line_names_step_10_only_where_it_mapped_a_stretch():
     """A break with no stretch to map again (each as long as half the model, or no seam
-    beside it) leaves step 10's record empty: the evidence line does not speak of it; one
-    attempt mapped, and one taken, are counted."""
-    assert "beside a break" not in _evidence(
-        {"mapping_seconds": 3.0, "mappings": 2, "break_repair": {"attempts": [], "taken": None}}
-    )
+    beside it) leaves step 10's record empty: the evidence line does not speak of it; the
+    attempts mapped, and those taken, are counted, with their rounds where there are more
+    than one."""
+    assert "beside a break" not in _evidence(_repair(([], None)))
     attempt = {"pairs_cut": 9, "breaks_left": 0, "models": 1, "registered": 32}
-    tried = _evidence(
-        {
-            "mapping_seconds": 3.0,
-            "mappings": 2,
-            "break_repair": {"attempts": [attempt], "taken": None},
-        }
-    )
+    tried = _evidence(_repair(([attempt], None)))
     assert "1 stretch(es) beside a break mapped again" in tried and "taken" not in tried
-    taken = _evidence(
-        {"mapping_seconds": 3.0, "mappings": 2, "break_repair": {"attempts": [attempt], "taken": 0}}
-    )
-    assert "one taken (9 pairs cut)" in taken
+    assert "rounds" not in tried
+    taken = _evidence(_repair(([attempt], 0)))
+    assert "1 taken (9 pairs cut)" in taken and "rounds" not in taken
+    other = attempt | {"pairs_cut": 12}
+    twice = _evidence(_repair(([attempt, attempt], 1), ([other], 0), ([attempt], None)))
+    assert "4 stretch(es) beside a break mapped again" in twice
+    assert "in 3 rounds, 2 taken (9 + 12 pairs cut)" in twice
+
+
+class _RepairRounds(ConflictScorer):
+    """The conflict scorer whose step-10 rounds (:meth:`ConflictScorer.repaired`) follow
+    ``plan``: (attempts, taken or not, breaks its models leave) each; it records the budget
+    each round was given and the models each started from."""
+
+    def __init__(self, plan):
+        super().__init__(repair_breaks=True)  # max_retries 8
+        self.plan, self.budgets, self.starts, self.left = list(plan), [], [], []
+
+    def repaired(self, database, images, pairs, inliers, p, views, stamp, details, budget=None):
+        self.budgets.append(budget)
+        self.starts.append(views)
+        attempts, taken, left = self.plan.pop(0)
+        done = {"carried_before": 0.0, "attempts": [{}] * min(attempts, budget), "taken": None}
+        if not taken:
+            return None, done
+        self.left = left
+        return [f"models of round {len(self.budgets)}"], done | {"taken": 0}
+
+    def breaks_left(self, views, pairs, inliers):
+        return self.left
+
+
+@pytest.mark.parametrize(
+    "plan, budgets, recorded, last",
+    [
+        # one taken, leaving no break: done
+        ([(3, True, [])], [8], [3], 1),
+        # one taken that leaves a break: a round more from its models, which takes none
+        ([(3, True, ["a break"]), (2, False, None)], [8, 5], [3, 2], 1),
+        # ... or finds no stretch to map: that round is not recorded
+        ([(3, True, ["a break"]), (0, False, None)], [8, 5], [3], 1),
+        # two taken, the second leaving no break
+        ([(3, True, ["a break"]), (2, True, [])], [8, 5], [3, 2], 2),
+        # the attempts of every round count against max_retries (8) together
+        ([(3, True, ["a break"]), (9, True, ["a break"])], [8, 5], [3, 5], 2),
+        ([(4, True, ["a break"]), (4, True, ["a break"])], [8, 4], [4, 4], 2),
+        # none taken in the first round: the models it started from
+        ([(3, False, None)], [8], [3], 0),
+    ],
+)
+def test_step_10_maps_again_from_the_models_it_took_while_they_leave_breaks(
+    plan, budgets, recorded, last
+):
+    """Step 10's rounds: each starts from the models the round before took, while those leave
+    breaks and attempts are left of ``max_retries``; the last models taken come back (those
+    it started from when none is), with their breaks in ``breaks_left``."""
+    scorer = _RepairRounds(plan)
+    details = {"breaks_left": ["a break"]}
+    start = ["the last model"]
+    views = scorer.repair_rounds(None, None, [], {}, {}, start, None, details)
+    assert scorer.budgets == budgets
+    models = [start] + [[f"models of round {k}"] for k in range(1, len(budgets) + 1)]
+    assert scorer.starts == models[: len(budgets)]  # each round from the one before's
+    assert views == models[last]
+    rounds = details["break_repair"]["rounds"]
+    assert [len(r["attempts"]) for r in rounds] == recorded
+    assert details["break_repair"]["margin"] == 70.0
+    assert details["breaks_left"] == (["a break"] if last == 0 else plan[last - 1][2])
 
 
 class _StartsAhead(ConflictScorer):
@@ -1829,12 +1902,10 @@ def test_no_attempt_is_taken_that_carries_no_more_than_the_model_before(
     details = {"breaks_left": scorer.breaks_left(views, pairs, inliers)}
     details.update(mapping_seconds=0.0, mappings=1)
     before = dict(p)
-    assert (
-        scorer.repaired(database, turntable.image_path, pairs, inliers, p, views, stamp, details)
-        is None
+    after, record = scorer.repaired(
+        database, turntable.image_path, pairs, inliers, p, views, stamp, details
     )
-    assert p == before and details["break_repair"]["taken"] is None
-    record = details["break_repair"]
+    assert after is None and p == before and record["taken"] is None
     assert record["attempts"] and record["carried_before"] > max(
         a["carried"] for a in record["attempts"]
     )
@@ -1857,20 +1928,25 @@ def test_no_attempt_is_taken_that_carries_more_by_no_more_than_the_margin(
 ):
     """The attempts of the moved stretch, which carry more than the model before (and are
     taken at the default margin: the test above), with a margin wider than what any of them
-    gains: none is taken, p is as it was, and the record says the margin."""
+    gains: none is taken, p is as it was, step 10's rounds stop after the first and give
+    back the model they started from, and the record says the margin."""
     view, pairs, inliers, p, _, _ = _moved_stretch_state(turntable, turntable_known)
     database, stamp = _stamped_copy(turntable, tmp_path)
     scorer = _WideMargin(1e6)
-    details = {"breaks_left": scorer.breaks_left([view], pairs, inliers)}
-    details.update(mapping_seconds=0.0, mappings=1)
-    before = dict(p)
+    left = scorer.breaks_left([view], pairs, inliers)
+    details = {"breaks_left": left, "mapping_seconds": 0.0, "mappings": 1}
+    before, views = dict(p), [view]
     assert (
-        scorer.repaired(database, turntable.image_path, pairs, inliers, p, [view], stamp, details)
-        is None
+        scorer.repair_rounds(
+            database, turntable.image_path, pairs, inliers, p, views, stamp, details
+        )
+        is views
     )
     record = details["break_repair"]
-    assert p == before and record["taken"] is None and record["margin"] == 1e6
-    gained = max(a["carried"] for a in record["attempts"]) - record["carried_before"]
+    assert p == before and record["margin"] == 1e6 and details["breaks_left"] == left
+    assert len(record["rounds"]) == 1 and record["rounds"][0]["taken"] is None
+    done = record["rounds"][0]
+    gained = max(a["carried"] for a in done["attempts"]) - done["carried_before"]
     assert 0 < gained < 1e6  # taken without the margin
 
 

@@ -197,7 +197,7 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    26's step 10: 12 of 16 and 3 of 196). The summary names the pairs, the JSON lists
    them (``breaks_left``); step 10 acts on them, and step 9 then looks at its model.
 10. **Mapping again without what holds a stretch beside a break** (``repair_breaks``,
-    session 25, on by default since session 26: :meth:`ConflictScorer.repaired`): where
+    session 25, on by default since session 26: :meth:`ConflictScorer.repair_rounds`): where
     step 9 finds breaks, each stretch of the capture order (taken as a ring) from a break
     to the next *seam* on either side -- two photos taken one after the other that are no
     candidate pair, a pair removed, or one the model carries under ``seam_share`` (0.7) of
@@ -209,7 +209,11 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
     the last model -- by more than one break's worth, ``break_inliers`` x (1 -
     ``break_share``), 70 at the defaults (:meth:`ConflictScorer.repair_margin`, session
     28) -- leave no more breaks, in no more models, registering no fewer images
-    (:func:`repairs`); its cut pairs get p = 0, its end pairs p = 1. Consecutive photos
+    (:func:`repairs`); its cut pairs get p = 0, its end pairs p = 1. While the models
+    taken still leave breaks, a round more starts from them (its stretches end at the
+    pairs cut before too), all rounds together within ``max_retries`` attempts
+    (:meth:`ConflictScorer.repair_rounds`, session 28): where two stretches are folded
+    apart, one mapping puts one right. Consecutive photos
     see the same place: a mapping that puts the stretch where its neighbours are carries
     their inliers, a fold leaves them apart. Since session 27 the seam end of a stretch is
     cut, not kept (where consecutive photos turn from one copy to the other, 35-60 % of
@@ -531,11 +535,9 @@ class ConflictScorer:
         # Step 9: what the last model still puts apart (a warning; no p changes).
         details["breaks_left"] = self.breaks_left(views, pairs, inliers)
         if self.repair_breaks and details["breaks_left"] and self.transfer_error is not None:
-            # Step 10: a mapping without the pairs that hold a stretch beside a break.
-            repaired = self.repaired(database, images, pairs, inliers, p, views, stamp, details)
-            if repaired is not None:
-                views = repaired
-                details["breaks_left"] = self.breaks_left(views, pairs, inliers)
+            # Step 10: a mapping without the pairs that hold a stretch beside a break, again
+            # from the mapping taken while that leaves breaks.
+            views = self.repair_rounds(database, images, pairs, inliers, p, views, stamp, details)
         last = details["rounds"][0]
         details["pairs_judged"] = last["pairs_judged"]
         details["pairs_not_judged_kept"] = last["pairs_not_judged_kept"]
@@ -844,17 +846,44 @@ class ConflictScorer:
                     shares[pid] = share
         return shares
 
-    def repaired(self, database, images, pairs, inliers, p, views, stamp, details):
-        """Step 10 (``repair_breaks``): for each stretch beside a break of the last model
-        (:meth:`repair_stretches`, at most ``max_retries`` of them), a fresh private copy
-        without every pair between the stretch and the rest of its model but the breaks at its
-        ends (:meth:`stretch_attempt`), mapped. The attempt whose models carry the most of the
-        inliers of photos taken one after the other (:meth:`consecutive_carried`) is taken if
-        they carry more than the last model by more than :meth:`repair_margin`, leave no more
-        breaks (step 9), in no more models,
-        registering no fewer images (:func:`repairs`): its cut pairs get p = 0, its end pairs
-        p = 1 (updates ``p`` in place), and its models are returned (None: no attempt
-        taken)."""
+    def repair_rounds(self, database, images, pairs, inliers, p, views, stamp, details):
+        """Step 10's rounds (:meth:`repaired`): each maps the stretches beside the breaks of
+        the models the round before took, until one takes none, no break is left, or
+        ``max_retries`` attempts are mapped in all (a round after the first with no stretch
+        to map is not recorded). Two stretches folded apart each need
+        their own cut, and one mapping puts one right: the next starts from it (duplicates
+        17 and 71, session 28). Updates ``p`` and ``details`` (``break_repair``: the margin
+        and each round's record; ``breaks_left``: the last models'); returns the last
+        models."""
+        record = {"margin": round(self.repair_margin(), 1), "rounds": []}
+        details["break_repair"] = record
+        budget = self.max_retries
+        while details["breaks_left"] and budget > 0:
+            after, done = self.repaired(
+                database, images, pairs, inliers, p, views, stamp, details, budget
+            )
+            if record["rounds"] and not done["attempts"]:
+                break  # (no stretch beside the breaks the last round left: no round more)
+            record["rounds"].append(done)
+            budget -= len(done["attempts"])
+            if after is None:
+                break
+            views = after
+            details["breaks_left"] = self.breaks_left(views, pairs, inliers)
+        return views
+
+    def repaired(self, database, images, pairs, inliers, p, views, stamp, details, budget=None):
+        """One round of step 10 (``repair_breaks``): for each stretch beside a break of the
+        last model (:meth:`repair_stretches`, at most ``budget`` of them, else
+        ``max_retries``), a fresh private copy without every pair between the stretch and the
+        rest of its model but the breaks at its ends (:meth:`stretch_attempt`), mapped. The
+        attempt whose models carry the most of the inliers of photos taken one after the
+        other (:meth:`consecutive_carried`) is taken if they carry more than the last model by
+        more than :meth:`repair_margin`, leave no more breaks (``details["breaks_left"]``,
+        step 9), in no more models, registering no fewer images (:func:`repairs`): its cut
+        pairs get p = 0, its end pairs p = 1 (updates ``p`` in place). Returns (the models
+        taken, None when none is; the round's record: what the last model carried, each
+        attempt, the one taken). Counts its mappings and their seconds in ``details``."""
         from xdg_filter.colmap.mapping import copy_database
         from xdg_filter.colmap.sqlite_files import check_database_unchanged
 
@@ -870,7 +899,7 @@ class ConflictScorer:
             (view, stretch)
             for view in views
             for stretch in self.repair_stretches(view, pairs, inliers, p)
-        ][: self.max_retries]
+        ][: self.max_retries if budget is None else budget]
         trials = [
             self.stretch_attempt(view, stretch, pairs, inliers) for view, stretch in stretches
         ]
@@ -904,20 +933,19 @@ class ConflictScorer:
                 )
                 if repairs(before, shape, margin) and (best is None or shape[3] > best[4]):
                     best = (number, cut, ends, after, shape[3])
-        details["break_repair"] = {
+        done = {
             "carried_before": round(before[3], 1),
-            "margin": round(margin, 1),
             "attempts": record,
             "taken": None if best is None else best[0],
         }
         if best is None:
-            return None
+            return None, done
         _, cut, ends, after, _ = best
         for pid in cut:
             p[pid] = 0.0
         for pid in ends:
             p[pid] = 1.0
-        return after
+        return after, done
 
     def repair_margin(self) -> float:
         """How many more inliers of consecutive photos than the last model step 10's attempt
@@ -1485,6 +1513,7 @@ def looked_at(details: dict, num_pairs: int) -> str:
     moved = sum(len(r.get("misplaced_images", [])) for r in rounds)
     back = sum(r.get("restored", 0) for r in rounds)
     inside = sum(r.get("contradicted_inside", 0) for r in rounds)
+    rounds10 = (details.get("break_repair") or {}).get("rounds", [])  # step 10's
     return (
         f"{details.get('mappings', len(rounds))} mapping(s) of a private copy "
         f"({details['mapping_seconds']:.0f} s), "
@@ -1512,14 +1541,15 @@ def looked_at(details: dict, num_pairs: int) -> str:
             else ""
         )
         + (
-            f"; {len(repair['attempts'])} stretch(es) beside a break mapped again without "
-            "the pairs that hold them"
+            f"; {tried} stretch(es) beside a break mapped again without the pairs that hold "
+            "them"
+            + (f" in {len(rounds10)} rounds" if len(rounds10) > 1 else "")
             + (
-                ""
-                if repair["taken"] is None
-                else f", one taken ({repair['attempts'][repair['taken']]['pairs_cut']} pairs cut)"
+                f", {len(taken)} taken ({' + '.join(taken)} pairs cut)"
+                if (taken := repairs_taken(rounds10))
+                else ""
             )
-            if (repair := details.get("break_repair")) and repair["attempts"]
+            if (tried := sum(len(r["attempts"]) for r in rounds10))
             else ""
         )
         + (
@@ -1528,6 +1558,11 @@ def looked_at(details: dict, num_pairs: int) -> str:
             else ""
         )
     )
+
+
+def repairs_taken(rounds: list[dict]) -> list[str]:
+    """The pairs cut by each attempt step 10's rounds took, in order, as texts."""
+    return [str(r["attempts"][r["taken"]]["pairs_cut"]) for r in rounds if r["taken"] is not None]
 
 
 def reconstruct(
