@@ -2086,6 +2086,24 @@ def test_only_the_end_pairs_that_are_breaks_stay_in_a_stretchs_attempt(turntable
         assert cut == every_cut | (every_end - breaks) and not cut & ends
 
 
+def test_an_end_pair_the_model_cannot_judge_stays_in_a_stretchs_attempt(turntable, turntable_known):
+    """An end pair of a stretch with too few inliers on the model's 3D points to tell what the
+    model carries of it (step 8's NaN) stays, as every end pair did before session 27: here
+    the seam end of a stretch beside a break, which is cut when its inliers can be judged."""
+    view, pairs, inliers, p, _, moved = _moved_stretch_state(turntable, turntable_known)
+    breaks = {b["pair_id"] for b in ConflictScorer().breaks_left([view], pairs, inliers)}
+    scorer = ConflictScorer(repair_breaks=True, seam_share=1.0)
+    stretch = next(
+        f for f in scorer.repair_stretches(view, pairs, inliers, p) if len(f) < len(moved)
+    )
+    _, every_cut, every_end = stretch_cut(view, stretch, pairs)
+    (seam_end,) = every_end - breaks
+    assert seam_end in scorer.stretch_attempt(view, stretch, pairs, inliers)[1]  # judged: cut
+    unjudged = inliers | {seam_end: inliers[seam_end][:0]}  # no inlier left to carry
+    _, cut, ends = scorer.stretch_attempt(view, stretch, pairs, unjudged)
+    assert ends == every_end and cut == every_cut
+
+
 def test_the_consecutive_photos_carried_are_more_in_the_correct_model(turntable, turntable_known):
     """Step 10's measure: the inliers of consecutive photos' pairs that a model carries, summed
     over its candidate pairs of photos taken one after the other. The correct model carries

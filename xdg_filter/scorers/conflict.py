@@ -193,8 +193,9 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
    the 27 that stay folded or split, and by 2 of the 185 repaired (duplicates 11 and 33: the
    mapping after the edit is correct, though the scorer's own last model puts those two
    photos apart). With step 10 on (the default since session 26; its ends and its measure
-   session 27's), 4 of the 9 that stay folded or split and 4 of the 203 repaired (session
-   26's step 10: 12 of 16 and 3 of 196). The summary names the pairs, the JSON lists
+   session 27's, its margin and rounds session 28's), 2 of the 7 that stay folded or split
+   and 4 of the 205 repaired (session 27's step 10: 4 of 9 and 4 of 203; session 26's: 12
+   of 16 and 3 of 196). The summary names the pairs, the JSON lists
    them (``breaks_left``); step 10 acts on them, and step 9 then looks at its model.
 10. **Mapping again without what holds a stretch beside a break** (``repair_breaks``,
     session 25, on by default since session 26: :meth:`ConflictScorer.repair_rounds`): where
@@ -221,8 +222,8 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
     is judged by what it carries, not by its count of breaks (a mapping that put the
     stretch right could leave a mixed pair at its seam under ``break_share``, a break by
     count). It only runs where step 9 found breaks (2 of the 185 rendered scenes repaired
-    without it); it repairs 18 of the 25 folds of the scene table that leave one (the
-    README's scene table; docs/conflict-sessions.md, Sessions 25-27).
+    without it); it repairs 20 of the 25 folds of the scene table that leave one (the
+    README's scene table; docs/conflict-sessions.md, Sessions 25-28).
 
 No dense image x image array: edges, tree and conflicts live on the candidate pairs.
 """
@@ -1499,7 +1500,7 @@ def breaks_left_warning(left: list[dict]) -> str:
         f"the conflict scorer's last model still puts apart {len(left)} pair(s) of photos taken "
         f"one after the other that match strongly: {shown}{more}. The model may still be "
         "folded there (on 212 rendered scenes, after mapping again beside each such pair, one "
-        "was left by 4 of the 9 that stayed folded or split and by 4 of the 203 repaired): "
+        "was left by 2 of the 7 that stayed folded or split and by 4 of the 205 repaired): "
         "check those photos in the model before trusting it"
     )
 
