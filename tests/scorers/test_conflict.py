@@ -1817,24 +1817,24 @@ def test_the_evidence_line_names_step_10_only_where_it_mapped_a_stretch():
 class _RepairRounds(ConflictScorer):
     """The conflict scorer whose step-10 rounds (:meth:`ConflictScorer.repaired`) follow
     ``plan``: (attempts, taken or not, breaks its models leave) each; it records the budget
-    each round was given and the models each started from."""
+    each round was given, the models each started from and what it was told they carry."""
 
     def __init__(self, plan):
         super().__init__(repair_breaks=True)  # max_retries 8
-        self.plan, self.budgets, self.starts, self.left = list(plan), [], [], []
+        self.plan, self.budgets, self.starts, self.told = list(plan), [], [], []
 
-    def repaired(self, database, images, pairs, inliers, p, views, stamp, details, budget=None):
+    def repaired(
+        self, database, images, pairs, inliers, p, views, stamp, details, budget=None, carried=None
+    ):
         self.budgets.append(budget)
         self.starts.append(views)
+        self.told.append(carried)
         attempts, taken, left = self.plan.pop(0)
         done = {"carried_before": 0.0, "attempts": [{}] * min(attempts, budget), "taken": None}
         if not taken:
             return None, done
-        self.left = left
-        return [f"models of round {len(self.budgets)}"], done | {"taken": 0}
-
-    def breaks_left(self, views, pairs, inliers):
-        return self.left
+        number = len(self.budgets)
+        return ([f"models of round {number}"], left, 1000.0 * number), done | {"taken": 0}
 
 
 @pytest.mark.parametrize(
@@ -1860,7 +1860,8 @@ def test_step_10_maps_again_from_the_models_it_took_while_they_leave_breaks(
 ):
     """Step 10's rounds: each starts from the models the round before took, while those leave
     breaks and attempts are left of ``max_retries``; the last models taken come back (those
-    it started from when none is), with their breaks in ``breaks_left``."""
+    it started from when none is), with their breaks in ``breaks_left`` as the round that
+    took them found them."""
     scorer = _RepairRounds(plan)
     details = {"breaks_left": ["a break"]}
     start = ["the last model"]
@@ -1868,6 +1869,8 @@ def test_step_10_maps_again_from_the_models_it_took_while_they_leave_breaks(
     assert scorer.budgets == budgets
     models = [start] + [[f"models of round {k}"] for k in range(1, len(budgets) + 1)]
     assert scorer.starts == models[: len(budgets)]  # each round from the one before's
+    # ... told what they carry by the round that took them (the first measures its own)
+    assert scorer.told == [None] + [1000.0 * k for k in range(1, len(budgets))]
     assert views == models[last]
     rounds = details["break_repair"]["rounds"]
     assert [len(r["attempts"]) for r in rounds] == recorded
@@ -1902,10 +1905,10 @@ def test_no_attempt_is_taken_that_carries_no_more_than_the_model_before(
     details = {"breaks_left": scorer.breaks_left(views, pairs, inliers)}
     details.update(mapping_seconds=0.0, mappings=1)
     before = dict(p)
-    after, record = scorer.repaired(
+    taken, record = scorer.repaired(
         database, turntable.image_path, pairs, inliers, p, views, stamp, details
     )
-    assert after is None and p == before and record["taken"] is None
+    assert taken is None and p == before and record["taken"] is None
     assert record["attempts"] and record["carried_before"] > max(
         a["carried"] for a in record["attempts"]
     )

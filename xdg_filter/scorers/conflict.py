@@ -858,22 +858,23 @@ class ConflictScorer:
         models."""
         record = {"margin": round(self.repair_margin(), 1), "rounds": []}
         details["break_repair"] = record
-        budget = self.max_retries
+        budget, carried = self.max_retries, None  # (None: the first round measures it)
         while details["breaks_left"] and budget > 0:
-            after, done = self.repaired(
-                database, images, pairs, inliers, p, views, stamp, details, budget
+            taken, done = self.repaired(
+                database, images, pairs, inliers, p, views, stamp, details, budget, carried
             )
             if record["rounds"] and not done["attempts"]:
                 break  # (no stretch beside the breaks the last round left: no round more)
             record["rounds"].append(done)
             budget -= len(done["attempts"])
-            if after is None:
+            if taken is None:
                 break
-            views = after
-            details["breaks_left"] = self.breaks_left(views, pairs, inliers)
+            views, details["breaks_left"], carried = taken  # as the round judged them
         return views
 
-    def repaired(self, database, images, pairs, inliers, p, views, stamp, details, budget=None):
+    def repaired(
+        self, database, images, pairs, inliers, p, views, stamp, details, budget=None, carried=None
+    ):
         """One round of step 10 (``repair_breaks``): for each stretch beside a break of the
         last model (:meth:`repair_stretches`, at most ``budget`` of them, else
         ``max_retries``), a fresh private copy without every pair between the stretch and the
@@ -882,9 +883,12 @@ class ConflictScorer:
         other (:meth:`consecutive_carried`) is taken if they carry more than the last model by
         more than :meth:`repair_margin`, leave no more breaks (``details["breaks_left"]``,
         step 9), in no more models, registering no fewer images (:func:`repairs`): its cut
-        pairs get p = 0, its end pairs p = 1 (updates ``p`` in place). Returns (the models
-        taken, None when none is; the round's record: what the last model carried, each
-        attempt, the one taken). Counts its mappings and their seconds in ``details``."""
+        pairs get p = 0, its end pairs p = 1 (updates ``p`` in place). ``carried``: what
+        ``views`` carry, when known (the round before's measure of them; else measured here).
+        Returns (None when no attempt is taken, else the models taken with their breaks and
+        what they carry, from the one transfer that judged them; the round's record: what the
+        last model carried, each attempt, the one taken). Counts its mappings and their
+        seconds in ``details``."""
         from xdg_filter.colmap.mapping import copy_database
         from xdg_filter.colmap.sqlite_files import check_database_unchanged
 
@@ -892,7 +896,7 @@ class ConflictScorer:
             len(details["breaks_left"]),
             len(views),
             sum(v.num_images for v in views),
-            self.consecutive_carried(views, pairs, inliers),
+            self.consecutive_carried(views, pairs, inliers) if carried is None else carried,
         )
         margin = self.repair_margin()
         removed = {pid for pid, v in p.items() if v < KEEP_THRESHOLD}
@@ -932,8 +936,8 @@ class ConflictScorer:
                         "carried": round(shape[3], 1),
                     }
                 )
-                if repairs(before, shape, margin) and (best is None or shape[3] > best[4]):
-                    best = (number, cut, ends, after, shape[3])
+                if repairs(before, shape, margin) and (best is None or shape[3] > best[3][2]):
+                    best = (number, cut, ends, (after, left, shape[3]))
         done = {
             "carried_before": round(before[3], 1),
             "attempts": record,
@@ -941,12 +945,12 @@ class ConflictScorer:
         }
         if best is None:
             return None, done
-        _, cut, ends, after, _ = best
+        _, cut, ends, taken = best
         for pid in cut:
             p[pid] = 0.0
         for pid in ends:
             p[pid] = 1.0
-        return after, done
+        return taken, done
 
     def repair_margin(self) -> float:
         """How many more inliers of consecutive photos than the last model step 10's attempt
