@@ -118,6 +118,7 @@ SEARCHES = {
 
 def measure(num_images: int, num_pairs: int, search: str) -> dict:
     from xdg_filter.scorers.conflict import ConflictScorer, Split, pairs_inside
+    from xdg_filter.scorers.splits import capture_order_holds, capture_order_support
 
     start = time.perf_counter()
     view, pairs, inliers = synthetic_view(num_images, num_pairs)
@@ -161,6 +162,12 @@ def measure(num_images: int, num_pairs: int, search: str) -> dict:
     look = time.perf_counter()
     stretches = scorer.break_splits(view, edges, matches, strength, taken)
     look = time.perf_counter() - look
+    # Session 29's check, before the first mapping, that the names read as an order of
+    # capture (ConflictScorer.capture_order less its read of the names): one pass over every
+    # pair and every photo's pairs sorted by inliers. The walk is named in capture order.
+    check = time.perf_counter()
+    order = capture_order_support(list(view.names), edges, strength)
+    check_order = time.perf_counter() - check
     return {
         "search": search,
         "images": num_images,
@@ -172,6 +179,8 @@ def measure(num_images: int, num_pairs: int, search: str) -> dict:
         "of it step 9 s": round(step9, 2),
         "step 6 check s (halves / alternate)": f"{check_halves:.1f} / {check_alternate:.1f}",
         "step 4 stretch look s (halves taken)": round(look, 2),
+        "order check s": round(check_order, 2),
+        "order trusted": capture_order_holds(*order),
         "peak GiB": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),
         "splits taken": len(details["splits"]),
         "kept": sum(v == 1.0 for v in p.values()),

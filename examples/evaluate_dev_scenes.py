@@ -28,6 +28,11 @@ e.g. a 64-view turntable like a real all-round capture. Each is cached under its
 ``--leave-out NAME`` (repeatable) drops those images from a copy of each scene's database (as
 if never photographed; the cache is untouched): what a scene is without its hardest views.
 
+``--shuffle-names SEED`` gives each image another image's name (a random permutation drawn
+from SEED) in a copy of each scene's database, with its truth and a folder of links named so
+(ids, pairs and the cache untouched): photos named in no order of capture, as a collection
+named by hashes or download ids is.
+
 ``--sensitivity`` maps the conflict scorer's first reconstruction once per scene and then
 scores it with every setting at its default and at -50 % / +50 % (one setting changed at a
 time; ``keep_across``, a rule, off; ``max_view_angle``, a rule off by default, on at 40
@@ -45,6 +50,7 @@ import fcntl
 import inspect
 import os
 import pickle
+import random
 import shutil
 import sqlite3
 import sys
@@ -256,6 +262,43 @@ def leave_out(demo: DemoScene, names: list[str], workdir: Path) -> DemoScene:
     )
 
 
+def shuffle_names(demo: DemoScene, seed: int, workdir: Path) -> DemoScene:
+    """The scene with its image names permuted (drawn from ``seed``): a copy of its database
+    whose images are renamed, a folder of links under the new names to the rendered images,
+    and its truth under them."""
+    names = sorted(demo.images)
+    drawn = names[:]
+    random.Random(seed).shuffle(drawn)
+    new = dict(zip(names, drawn, strict=True))
+    folder = Path(tempfile.mkdtemp(dir=workdir))
+    database = folder / "database.db"
+    source = sqlite3.connect(f"{demo.database_path.resolve().as_uri()}?mode=ro", uri=True)
+    target = sqlite3.connect(database)
+    source.backup(target)
+    source.close()
+    rows = target.execute("SELECT image_id, name FROM images").fetchall()
+    if unknown := sorted({name for _, name in rows} - set(new)):
+        raise SystemExit(f"--shuffle-names: {demo.database_path}: no truth for {unknown[0]}")
+    with target:
+        # Through names no image holds (the column is UNIQUE), then to the new ones.
+        for image_id, name in rows:
+            target.execute("UPDATE images SET name = ? WHERE image_id = ?", (f"~{name}", image_id))
+        for image_id, name in rows:
+            target.execute("UPDATE images SET name = ? WHERE image_id = ?", (new[name], image_id))
+    target.close()
+    images = folder / "images"
+    images.mkdir()
+    for name, renamed in new.items():
+        (images / renamed).symlink_to((demo.image_path / name).resolve())
+    return dataclasses.replace(
+        demo,
+        database_path=database,
+        image_path=images,
+        images={new[n]: truth for n, truth in demo.images.items()},
+        pairs=[dataclasses.replace(p, name1=new[p.name1], name2=new[p.name2]) for p in demo.pairs],
+    )
+
+
 def candidates_of(demo: DemoScene):
     with ColmapDatabase.open(demo.database_path, writable=False) as db:
         candidates = db.list_pairs(15).candidates
@@ -315,6 +358,9 @@ def scene_rows(demo: DemoScene, workdir: Path, scorers) -> list[dict]:
     for scorer in scorers:
         scores = scorer.score(ScoringInputs(candidates, demo.database_path, demo.image_path))
         row = {"run": scorer.name, **judge(demo, removed_by(scores.p_match), workdir)}
+        if (order := getattr(scorer, "details", {}).get("capture_order")) is not None:
+            # whether the names read as an order of capture (else steps 2, 4, 9, 10 skipped)
+            row["order"] = f"{order['held']}/{order['pairs']}" + ("" if order["trusted"] else " no")
         if (left := getattr(scorer, "details", {}).get("breaks_left")) is not None:
             row["breaks left"] = len(left)  # step 9: where its last model may still be folded
         if (repair := getattr(scorer, "details", {}).get("break_repair")) is not None:
@@ -381,6 +427,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--leave-out", action="append", default=[], metavar="NAME", help="an image to drop"
     )
+    parser.add_argument(
+        "--shuffle-names",
+        type=int,
+        metavar="SEED",
+        help="give each image another's name (a permutation drawn from SEED), in a copy",
+    )
     parser.add_argument("--views", type=int, help="render each kind with this many views")
     parser.add_argument(
         "--image-scale", type=float, default=1.0, help="image size and focal length times this"
@@ -428,6 +480,9 @@ def main(argv: list[str] | None = None) -> int:
                 if args.leave_out:
                     demo = leave_out(demo, args.leave_out, Path(scratch))
                     label["scene"] += f" without {len(args.leave_out)} image(s)"
+                if args.shuffle_names is not None:
+                    demo = shuffle_names(demo, args.shuffle_names, Path(scratch))
+                    label["scene"] += f" names shuffled ({args.shuffle_names})"
                 if args.sensitivity:
                     rows.append(
                         {**label, **sensitivity_row(demo, Path(scratch), settings, args.vary)}

@@ -81,7 +81,8 @@ scorer_option = shared(
     "weight-free conflict scorer (maps a private copy of the database once a round, until a "
     "round removes nothing or after six, cuts groups of images that contradict each other, "
     "and maps again where its last model still puts apart two photos taken one after the "
-    "other), or past "
+    "other -- the order of the names, where the pairs show the photos were taken in it: "
+    "IMG_0001, IMG_0002, ...), or past "
     f"{CONFLICT_MAX_IMAGES} images the geometric one. geometric: the match graph only, no "
     "mapping. conflict: always maps. file: reads --scores.",
 )

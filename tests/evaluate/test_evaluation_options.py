@@ -139,8 +139,45 @@ def test_the_scene_rows_count_the_breaks_the_conflict_scorers_last_model_leaves(
     assert "breaks left" not in rows[0] and "breaks left" not in rows[1]
     assert rows[2]["breaks left"] == 0 and rows[2]["verdict"] == "correct"
     assert "step 10" not in rows[2]  # no break: step 10 never ran
+    # The demo street's 24 photos are named in the order they were taken: trusted ("no" not).
+    assert rows[2]["order"] == "23/23" and "order" not in rows[0] and "order" not in rows[1]
     assert rows[3]["step 10"] == "2 tried, 7 cut, +105 carried (margin 70)"
     assert rows[4]["step 10"] == "2 tried, none taken, the most +105 carried (margin 70)"
     assert rows[5]["step 10"] == (
         "2 tried, 7 cut, +105 carried | 2 tried, 7 cut, +20 carried (margin 70)"
     )
+
+
+def test_shuffled_names_give_each_image_anothers_name_with_its_truth_and_its_picture(
+    dev, demo_scene, tmp_path
+):
+    """``evaluate_dev_scenes.shuffle_names`` (``--shuffle-names SEED``): in a copy of the
+    scene's database every image has another image's name (a permutation, the same for the
+    same seed), the link under its new name is its own rendered picture, its truth moved with
+    it, a pair's names are its images' new names; ids, pairs and the cached database are
+    untouched."""
+    import hashlib
+    import sqlite3
+
+    digest = hashlib.sha256(demo_scene.database_path.read_bytes()).hexdigest()
+    scene = dev.shuffle_names(demo_scene, 3, tmp_path)
+
+    def names(database):
+        with sqlite3.connect(f"{database.resolve().as_uri()}?mode=ro", uri=True) as con:
+            return dict(con.execute("SELECT image_id, name FROM images").fetchall())
+
+    before, after = names(demo_scene.database_path), names(scene.database_path)
+    assert sorted(before) == sorted(after) and sorted(before.values()) == sorted(after.values())
+    assert sum(before[i] != after[i] for i in before) >= len(before) // 2  # mostly moved
+    for image_id, name in after.items():
+        old = before[image_id]
+        assert scene.images[name] == demo_scene.images[old]
+        assert (scene.image_path / name).read_bytes() == (demo_scene.image_path / old).read_bytes()
+    assert [p.pair_id for p in scene.pairs] == [p.pair_id for p in demo_scene.pairs]
+    moved = {before[i]: after[i] for i in before}
+    assert all(
+        (p.name1, p.name2) == (moved[q.name1], moved[q.name2])
+        for p, q in zip(scene.pairs, demo_scene.pairs, strict=True)
+    )
+    assert names(dev.shuffle_names(demo_scene, 3, tmp_path).database_path) == after
+    assert hashlib.sha256(demo_scene.database_path.read_bytes()).hexdigest() == digest

@@ -11,6 +11,7 @@ import numpy as np
 import pycolmap
 import pytest
 from helpers.array_views import array_view
+from helpers.examples import load_example
 from helpers.synthetic import row_hashes
 
 from xdg_filter.colmap.database import ColmapDatabase, pair_id_to_image_pair
@@ -35,6 +36,8 @@ from xdg_filter.scorers.model_view import ModelView
 from xdg_filter.scorers.splits import (
     candidate_sides,
     capture_order,
+    capture_order_holds,
+    capture_order_support,
     closes_loop,
     sequence_breaks,
     sequence_sides,
@@ -148,6 +151,79 @@ def test_the_capture_order_is_the_natural_order_of_the_names(case):
     order = capture_order(names)
     assert [names[k] for k in order] == expected
     assert sorted(order.tolist()) == list(range(len(names)))
+
+
+def _ring_graph(n: int):
+    """Every pair of ``n`` photos taken round a ring, in order: the two next to each other
+    share 300 inliers, those two apart 150, any other two 20 (every pair verifies)."""
+    edges, strength = [], []
+    for a in range(n):
+        for b in range(a + 1, n):
+            step = min(b - a, n - (b - a))
+            edges.append((a, b))
+            strength.append({1: 300, 2: 150}.get(step, 20))
+    return np.array(edges), np.array(strength)
+
+
+def test_photos_named_in_the_order_they_were_taken_are_each_others_strong_pairs():
+    """In capture order (names IMG_1 ... IMG_12, ``IMG_10`` after ``IMG_9``) every two photos
+    next to each other are one of the two strongest pairs of each; the 12 ring pairs are the
+    only such pairs of the 66, so chance gives 11 x 12/66 = 2 of the 11. Trusted."""
+    edges, strength = _ring_graph(12)
+    names = [f"IMG_{k + 1}" for k in range(12)]
+    held, tested, chance = capture_order_support(names, edges, strength)
+    assert (held, tested) == (11, 11) and chance == pytest.approx(12 / 66)
+    assert capture_order_holds(held, tested, chance)
+
+
+def test_photos_named_in_no_order_of_capture_are_not_trusted():
+    """The same ring with each photo named by another place (node k named as place 5k mod
+    12): no two photos next to each other by name are next to each other on the ring, or two
+    apart. Not trusted. The strongest pairs of a photo count ties at the second count: with
+    every pair at 20 inliers, every pair is a strong pair, and no order can tell."""
+    edges, strength = _ring_graph(12)
+    names = [f"IMG_{(5 * k) % 12 + 1:02d}" for k in range(12)]
+    held, tested, chance = capture_order_support(names, edges, strength)
+    assert (held, tested) == (0, 11)
+    assert not capture_order_holds(held, tested, chance)
+    flat = np.full(len(edges), 20)
+    held, tested, chance = capture_order_support(names, edges, flat)
+    assert (held, tested, chance) == (11, 11, 1.0)
+    assert not capture_order_holds(held, tested, chance)
+
+
+@pytest.mark.parametrize(
+    "held, tested, chance, trusted",
+    [
+        (8, 10, 0.3, True),  # 8 against 3 by chance, 1.45 spread: 3.4 above it
+        (7, 10, 0.3, False),  # a majority, but 2.8 spreads above chance
+        (6, 10, 0.05, True),
+        (5, 10, 0.05, False),  # half is no majority
+        (3, 3, 1.0, False),  # every pair a strong pair: no order can tell
+        (0, 0, 0.0, False),  # one photo
+    ],
+)
+def test_an_order_is_trusted_by_a_majority_of_neighbours_well_above_chance(
+    held, tested, chance, trusted
+):
+    assert capture_order_holds(held, tested, chance) is trusted
+
+
+def test_the_scorer_trusts_the_names_of_a_rendered_capture_and_not_the_names_shuffled(
+    turntable, tmp_path
+):
+    """``ConflictScorer.capture_order`` on the rendered turntable's database (no mapping):
+    its 32 photos are named in the order they were rendered round the turntable, so the 31
+    photos next to each other by name are each a strong pair; with the names shuffled in a
+    copy (the evaluation program's ``shuffle_names``: real SQLite, the same ids and pairs) a
+    few are, as by chance, and the order is not trusted."""
+    inliers = _all_inliers(turntable.database_path)
+    pairs = [(pid, *pair_id_to_image_pair(pid)) for pid in inliers if len(inliers[pid])]
+    record = ConflictScorer().capture_order(turntable.database_path, pairs, inliers)
+    assert record["trusted"] and record["held"] == record["pairs"] == 31
+    shuffled = load_example("evaluate_dev_scenes").shuffle_names(turntable, 1, tmp_path)
+    record = ConflictScorer().capture_order(shuffled.database_path, pairs, inliers)
+    assert not record["trusted"] and record["pairs"] == 31 and record["held"] < 16
 
 
 def test_an_observation_outside_its_camera_frame_is_placed_in_a_cell_at_the_frame_edge():
@@ -2134,3 +2210,35 @@ def test_the_consecutive_photos_carried_are_more_in_the_correct_model(turntable,
     assert ConflictScorer(transfer_error=None).consecutive_carried([view], pairs, inliers) == 0
     view.names = None
     assert scorer.consecutive_carried([view], pairs, inliers) == 0
+
+
+@pytest.mark.slow
+def test_photos_named_in_no_order_of_capture_skip_the_capture_order_steps_and_stay_repaired(
+    turntable, tmp_path
+):
+    """The turntable with its photos' names shuffled (session 29): before, step 9 read two
+    random neighbours by name that the model puts apart -- a doppelganger pair -- as a break,
+    and step 10 kept such pairs as a stretch's ends and folded the scene again (3 doppelganger
+    pairs kept). Now the names are not trusted as an order of capture: steps 2, 4, 9 and 10
+    are skipped -- the scores are exactly those with them off -- the summary says so, and the
+    mapping without the removed pairs is correct."""
+    from xdg_filter.demo.build import neutralise_pairs, run_mapping
+    from xdg_filter.demo.fold import fold_report
+
+    scene = load_example("evaluate_dev_scenes").shuffle_names(turntable, 1, tmp_path)
+    inputs = _inputs(scene.database_path, scene.image_path)
+    scorer = ConflictScorer()
+    scores = scorer.score(inputs)
+    details = scorer.details
+    assert not details["capture_order"]["trusted"]
+    assert details["breaks_left"] == [] and "break_repair" not in details
+    assert not any(s["source"] != "camera graph" for r in details["rounds"] for s in r["splits"])
+    assert "no order of capture" in details["looked_at"] and not scores.warnings
+    assert scorer._in_order  # this run's: the next run judges its own names
+    off = ConflictScorer(sequence_breaks=0, break_inliers=None).score(inputs)
+    assert scores.p_match == off.p_match
+    database = tmp_path / "judged.db"
+    shutil.copy(scene.database_path, database)
+    neutralise_pairs(database, [pid for pid, v in scores.p_match.items() if v < 0.8])
+    report = fold_report(run_mapping(database, scene.image_path, tmp_path / "sparse"), scene)
+    assert report.verdict == "correct"

@@ -225,6 +225,25 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
     without it); it repairs 20 of the 25 folds of the scene table that leave one (the
     README's scene table; docs/conflict-sessions.md, Sessions 25-28).
 
+**Steps 2, 4, 9 and 10 read the capture order only where the names read as one**
+(:meth:`ConflictScorer.capture_order`, session 29). Before the first mapping, from the pairs
+alone: of the photos next to each other in the natural order of their names, how many are one
+of the two strongest pairs (by inliers) of one of them -- photos taken one after the other see
+the same place -- against what an order of no meaning gets by chance (the share of all pairs
+of two photos that are such a pair). The order is trusted when more than half are, and
+``ORDER_Z`` (3) standard deviations more than chance gives
+(:func:`~xdg_filter.scorers.splits.capture_order_holds`). Measured on every cached rendered
+scene (101) and the three shared real ones: in their order 0.67-1.0 of the neighbours are
+such pairs, at least 5.4 standard deviations above chance (the sparse temple ring the least);
+with the names shuffled (20 permutations of each) at most 0.33, at most 3.6 above chance.
+Why: with the names shuffled, step 9 read two random neighbours that the model puts apart --
+most often a doppelganger pair -- as a break, and step 10 kept such pairs as a stretch's ends
+and took the mapping that carried them: session 28's version folded all 21 scenes measured so
+(turntable 0-4, street 0-2, duplicates 0-9, plain-table box 0-2). Where the order is not
+trusted those steps are skipped (the scores are those with ``sequence_breaks=0`` and
+``break_inliers=None``) and the summary says so: 13 of the 21 are then repaired (the
+turntable and the street all, the duplicated boxes that the camera graph alone repairs).
+
 No dense image x image array: edges, tree and conflicts live on the candidate pairs.
 """
 
@@ -252,6 +271,8 @@ from xdg_filter.scorers.relocalise import misplaced_images
 from xdg_filter.scorers.splits import (
     candidate_sides,
     capture_order,
+    capture_order_holds,
+    capture_order_support,
     closes_loop,
     conductance,
     maximum_spanning_tree,
@@ -444,6 +465,9 @@ class ConflictScorer:
         self.max_retries = max_retries
         # The weakest split a later mapping refuted: no split as weak is taken again (step 6).
         self._bar = 0.0
+        # Whether this run's photos are named in an order of capture (:meth:`capture_order`):
+        # steps 2, 4, 9 and 10 read that order, and where it is none they are skipped.
+        self._in_order = True
         self.note = (
             f"conflicting observations in one first reconstruction (Heinly et al. 2014): "
             f"splits whose conflict is >= {min_conflict:g}"
@@ -507,12 +531,20 @@ class ConflictScorer:
             "refuted_splits": [],
         }
         self._bar = 0.0
+        details["capture_order"] = self.capture_order(database, pairs, inliers)
+        self._in_order = details["capture_order"]["trusted"]
         try:
             views, details["mappings"] = self._map_rounds(
                 database, images, pairs, inliers, first, p, details
             )
+            return self._last_steps(database, images, pairs, inliers, p, views, stamp, details)
         finally:
             self._bar = 0.0  # this run's: a later call starts without it, even after an error
+            self._in_order = True
+
+    def _last_steps(self, database, images, pairs, inliers, p, views, stamp, details):
+        """Steps 8-10 on the last round's models ``views``: updates ``p`` and ``details`` and
+        returns them."""
         if self.transfer_error is not None:
             # Step 8: the last mapping is the scorer's best view of the scene; a pair most of
             # whose inliers it contradicts goes (p = the share it explains). Not the pairs of
@@ -544,6 +576,32 @@ class ConflictScorer:
         details["pairs_not_judged_kept"] = last["pairs_not_judged_kept"]
         details["mapping_seconds"] = round(details["mapping_seconds"], 3)
         return p, details
+
+    def capture_order(self, database: Path, pairs, inliers) -> dict:
+        """Whether the photos of ``pairs`` are named in an order of capture
+        (:func:`~xdg_filter.scorers.splits.capture_order_support`): of the photos next to
+        each other in the natural order of their names, how many are one of the two strongest
+        pairs of one of them (``held`` of ``pairs``), what an order of no meaning gets
+        (``chance``, a share), and whether the order is trusted
+        (:func:`~xdg_filter.scorers.splits.capture_order_holds`). Steps 2, 4, 9 and 10 read
+        the capture order; where it is not trusted they are skipped (session 29: with the
+        names shuffled, step 10 kept doppelganger pairs as the ends of a stretch and folded
+        every one of eight repaired scenes)."""
+        with ColmapDatabase.open(database, writable=False) as db:
+            names = db.image_names()
+        ids = sorted({int(i) for _, a, b in pairs for i in (a, b)})
+        row = {image_id: k for k, image_id in enumerate(ids)}
+        edges = np.array([(row[a], row[b]) for _, a, b in pairs], dtype=np.int64)
+        strength = [0 if (m := inliers.get(pid)) is None else len(m) for pid, _, _ in pairs]
+        held, tested, chance = capture_order_support(
+            [names.get(i, str(i)) for i in ids], edges, strength
+        )
+        return {
+            "held": held,
+            "pairs": tested,
+            "chance": round(chance, 3),
+            "trusted": capture_order_holds(held, tested, chance),
+        }
 
     def _map_rounds(self, database, images, pairs, inliers, first, p, details):
         """Steps 6-7's loop: map, score, set aside, map again; updates ``p`` and ``details``
@@ -774,17 +832,18 @@ class ConflictScorer:
         return wrong
 
     def break_splits(self, view: ModelView, edges, matches: list, strength, taken) -> list:
-        """Step 4's stretch splits (``break_inliers``; none when it is None or nothing was
-        taken): two photos taken one after the other (capture order) that match by at least
-        ``break_inliers`` inliers but whose inliers the model carries less than ``break_share``
-        of (step 8's transfer) are a *break*. Measured (session 23, every round's model of 20
+        """Step 4's stretch splits (``break_inliers``; none when it is None, nothing was taken
+        or the names are in no order of capture, :meth:`capture_order`): two photos taken one
+        after the other (capture order) that match by at least ``break_inliers`` inliers but
+        whose inliers the model carries less than ``break_share`` of (step 8's transfer) are a
+        *break*. Measured (session 23, every round's model of 20
         scenes): all 53 such pairs were true pairs, at a fold's seam or at the boundary of a
         stretch misplaced inside one side of it; no correct model had one. A stretch of the
         capture order between two breaks inside one side of the taken splits (both breaks'
         images and the stretch on that side, the stretch shorter than half the model) is
         split from the rest of its side: its explained pairs across go, the breaks stay (step
         5's rule), and step 5 no longer sees the breaks as contradicted inside a side."""
-        off = self.break_inliers is None or self.transfer_error is None
+        off = self.break_inliers is None or self.transfer_error is None or not self._in_order
         if off or not taken or view.names is None:
             return []
         (order, position), strong = consecutive_pairs(view, edges, strength, self.break_inliers)
@@ -996,8 +1055,9 @@ class ConflictScorer:
         order taken as a ring here), the stretch of photos on either side of it up to the
         next *seam* -- two photos taken one after the other that are no candidate pair, or a
         pair removed (p below tau), or one the model carries under ``seam_share`` of --
-        when it holds fewer than half the model's images. Each stretch once, in order."""
-        if view.names is None or self.break_inliers is None:
+        when it holds fewer than half the model's images. Each stretch once, in order; none
+        where the names are in no order of capture (:meth:`capture_order`)."""
+        if view.names is None or self.break_inliers is None or not self._in_order:
             return []
         n = view.num_images
         order, position = capture_places(view)
@@ -1041,8 +1101,9 @@ class ConflictScorer:
         inliers the model carries less than ``break_share`` (step 4's break) -- over *every*
         candidate pair, those the rounds set aside too: a true pair that the model puts apart
         (the breaks measured were all true pairs), where the model may still be folded.
-        Largest first; none when ``break_inliers`` or ``transfer_error`` is None."""
-        if self.break_inliers is None or self.transfer_error is None:
+        Largest first; none when ``break_inliers`` or ``transfer_error`` is None, or the names
+        are in no order of capture (:meth:`capture_order`)."""
+        if self.break_inliers is None or self.transfer_error is None or not self._in_order:
             return []
         return self.breaks_and_carried(views, pairs, inliers, self.break_inliers)[0]
 
@@ -1256,8 +1317,9 @@ class ConflictScorer:
     def sequence_candidates(self, view, rows, local_edges, used, strength) -> list[np.ndarray]:
         """Step 2's capture-order candidates among ``rows`` (local masks): the stretches of
         the photos' name order between two of its breaks — two photos taken one after the
-        other that match but that the model does not use together, as at a fold's seams."""
-        if self.sequence_breaks == 0 or view.names is None:
+        other that match but that the model does not use together, as at a fold's seams. None
+        where the names are in no order of capture (:meth:`capture_order`)."""
+        if self.sequence_breaks == 0 or view.names is None or not self._in_order:
             return []
         order = capture_order([view.names[r] for r in rows.tolist()])
         if strength is None:
@@ -1562,6 +1624,20 @@ def looked_at(details: dict, num_pairs: int) -> str:
             if (kept := sum(r.get("rejoined", 0) for r in rounds) + details.get("rejoined", 0))
             else ""
         )
+        + order_skipped(details.get("capture_order"))
+    )
+
+
+def order_skipped(record: dict | None) -> str:
+    """The summary's clause when the names are in no order of capture
+    (:meth:`ConflictScorer.capture_order`): what was skipped, and why; empty otherwise."""
+    if record is None or record["trusted"]:
+        return ""
+    return (
+        f"; the image names are in no order of capture ({record['held']} of {record['pairs']} "
+        "photos next to each other by name are a strong pair, about "
+        f"{record['pairs'] * record['chance']:.0f} by chance), so the steps that read it "
+        "(stretches between capture breaks, the breaks left, mapping them again) were skipped"
     )
 
 

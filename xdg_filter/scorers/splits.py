@@ -11,6 +11,10 @@ import unicodedata
 
 import numpy as np
 
+# Standard deviations above chance that the photos next to each other in the order of their
+# names must be strong pairs, for that order to count as the order of capture.
+ORDER_Z = 3.0
+
 
 def candidate_sides(
     num_nodes: int, edges: np.ndarray, weights: np.ndarray, max_splits: int, pair_cuts: int
@@ -169,6 +173,52 @@ def digit_run_key(digits: str) -> tuple[int, str]:
     zeros dropped: compares as the run's value does."""
     value = "".join(str(unicodedata.decimal(c)) for c in digits).lstrip("0")
     return len(value), value
+
+
+def capture_order_support(names, edges: np.ndarray, strength, top: int = 2):
+    """How far the natural order of ``names`` (one per node) looks like an order of capture,
+    from the pairs alone: (photos next to each other in it whose pair is among the ``top``
+    strongest pairs of one of the two, photos next to each other in it, the share of *all*
+    pairs of two photos that are, which is what an order of no meaning gets by chance).
+    ``edges``: the candidate pairs as node pairs, ``strength``: their inliers (ties at the
+    ``top``-th count count).
+
+    Photos taken one after the other see the same place, so each one's strongest pairs are
+    mostly with the photos taken just before and after it (``top`` 2: those two); in an order
+    with nothing to do with the capture (photos named by a hash, a download id, a shuffle)
+    two neighbours are such a pair by chance only."""
+    n = len(names)
+    if n < 2:
+        return 0, 0, 1.0
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    strength = np.asarray(strength, dtype=np.float64)
+    partners: list[list[tuple[float, int]]] = [[] for _ in range(n)]
+    for (a, b), s in zip(edges.tolist(), strength.tolist(), strict=True):
+        if a != b:
+            partners[a].append((s, b))
+            partners[b].append((s, a))
+    strongest: list[set[int]] = []
+    for found in partners:
+        counts = sorted((s for s, _ in found), reverse=True)
+        least = counts[min(top, len(counts)) - 1] if counts else np.inf
+        strongest.append({other for s, other in found if s >= least})
+    related = {(min(a, b), max(a, b)) for a in range(n) for b in strongest[a]}
+    order = capture_order(names).tolist()
+    held = sum(b in strongest[a] or a in strongest[b] for a, b in itertools.pairwise(order))
+    return held, n - 1, len(related) / (n * (n - 1) / 2)
+
+
+def capture_order_holds(held: int, tested: int, chance: float, z: float = ORDER_Z) -> bool:
+    """Whether :func:`capture_order_support`'s counts say the names are in an order of
+    capture: most photos next to each other in it are a strong pair (``held`` over half of
+    ``tested``), and more of them than an order of no meaning gives, by ``z`` standard
+    deviations of that chance count (a binomial of ``tested`` draws at ``chance``). Where
+    every pair is a strong pair (``chance`` 1: a handful of photos), no order can tell."""
+    if tested < 1:
+        return False
+    expected = tested * chance
+    spread = float(np.sqrt(tested * chance * (1.0 - chance)))
+    return 2 * held > tested and held > expected and held >= expected + z * spread
 
 
 def sequence_breaks(
