@@ -233,7 +233,7 @@ the same place -- against what an order of no meaning gets by chance (the share 
 of two photos that are such a pair). The order is trusted when more than half are, and
 ``ORDER_Z`` (3) standard deviations more than chance gives
 (:func:`~xdg_filter.scorers.splits.capture_order_holds`). Measured on every cached rendered
-scene (101) and the three shared real ones: in their order 0.67-1.0 of the neighbours are
+scene (117) and the three shared real ones: in their order 0.67-1.0 of the neighbours are
 such pairs, at least 5.4 standard deviations above chance (the sparse temple ring the least);
 with the names shuffled (20 permutations of each) at most 0.33, at most 3.6 above chance.
 Why: with the names shuffled, step 9 read two random neighbours that the model puts apart --
