@@ -216,6 +216,17 @@ def cached_scene(cache: Path, kind: str, seed: int, variant: Variant = Variant()
         return demo
 
 
+def database_copy(demo: DemoScene, workdir: Path) -> tuple[Path, sqlite3.Connection]:
+    """A copy of the scene's database (SQLite's backup; the cache is only read) in a new
+    folder under ``workdir``, and a connection to the copy."""
+    database = Path(tempfile.mkdtemp(dir=workdir)) / "database.db"
+    source = sqlite3.connect(f"{demo.database_path.resolve().as_uri()}?mode=ro", uri=True)
+    target = sqlite3.connect(database)
+    source.backup(target)
+    source.close()
+    return database, target
+
+
 def leave_out(demo: DemoScene, names: list[str], workdir: Path) -> DemoScene:
     """The scene without the images ``names``: a copy of its database with their rows (image,
     frame, keypoints, descriptors, matches, two-view geometries) deleted, and its truth without
@@ -223,12 +234,7 @@ def leave_out(demo: DemoScene, names: list[str], workdir: Path) -> DemoScene:
     unknown = sorted(set(names) - set(demo.images))
     if unknown:
         raise SystemExit(f"--leave-out: no image {unknown[0]} in {demo.database_path}")
-    folder = Path(tempfile.mkdtemp(dir=workdir))
-    database = folder / "database.db"
-    source = sqlite3.connect(f"{demo.database_path.resolve().as_uri()}?mode=ro", uri=True)
-    target = sqlite3.connect(database)
-    source.backup(target)
-    source.close()
+    database, target = database_copy(demo, workdir)
     marks = ",".join("?" * len(names))
     ids = [
         r[0] for r in target.execute(f"SELECT image_id FROM images WHERE name IN ({marks})", names)
@@ -270,12 +276,7 @@ def shuffle_names(demo: DemoScene, seed: int, workdir: Path) -> DemoScene:
     drawn = names[:]
     random.Random(seed).shuffle(drawn)
     new = dict(zip(names, drawn, strict=True))
-    folder = Path(tempfile.mkdtemp(dir=workdir))
-    database = folder / "database.db"
-    source = sqlite3.connect(f"{demo.database_path.resolve().as_uri()}?mode=ro", uri=True)
-    target = sqlite3.connect(database)
-    source.backup(target)
-    source.close()
+    database, target = database_copy(demo, workdir)
     rows = target.execute("SELECT image_id, name FROM images").fetchall()
     if unknown := sorted({name for _, name in rows} - set(new)):
         raise SystemExit(f"--shuffle-names: {demo.database_path}: no truth for {unknown[0]}")
@@ -286,7 +287,7 @@ def shuffle_names(demo: DemoScene, seed: int, workdir: Path) -> DemoScene:
         for image_id, name in rows:
             target.execute("UPDATE images SET name = ? WHERE image_id = ?", (new[name], image_id))
     target.close()
-    images = folder / "images"
+    images = database.parent / "images"
     images.mkdir()
     for name, renamed in new.items():
         (images / renamed).symlink_to((demo.image_path / name).resolve())
