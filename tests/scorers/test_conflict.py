@@ -42,6 +42,7 @@ from xdg_filter.scorers.splits import (
     sequence_breaks,
     sequence_sides,
     tree_middle,
+    unplaced_neighbours,
 )
 
 
@@ -207,6 +208,45 @@ def test_an_order_is_trusted_by_a_majority_of_neighbours_well_above_chance(
     held, tested, chance, trusted
 ):
     assert capture_order_holds(held, tested, chance) is trusted
+
+
+def test_photos_named_out_of_their_place_leave_their_neighbours_unplaced():
+    """The ring named in order but for photos 3 and 9, whose names are swapped: every pair
+    of neighbours by name with photo 3 or 9 in it, and every pair whose other photo has 3 or
+    9 on its other side, is unplaced; the rest of the order, the ends and the ring's last and
+    first photo are placed. In order, nothing is unplaced."""
+    edges, strength = _ring_graph(12)
+    assert unplaced_neighbours([f"IMG_{k:02d}" for k in range(12)], edges, strength) == set()
+    place = list(range(12))
+    place[3], place[9] = 9, 3
+    names = [f"IMG_{place[k]:02d}" for k in range(12)]  # by name: 0 1 2 9 4 ... 8 3 10 11
+    found = unplaced_neighbours(names, edges, strength)
+    assert found == {(1, 2), (2, 9), (4, 9), (4, 5), (7, 8), (3, 8), (3, 10), (10, 11)}
+
+
+def test_a_break_between_photos_named_out_of_their_place_is_none(turntable, turntable_known):
+    """Steps 9 and 10 take a break only between two photos that their other neighbours by
+    name place there (``ConflictScorer.placed``; session 29: with 30 % of the names
+    shuffled, step 10 kept doppelganger pairs between photos named out of their place as
+    breaks and folded duplicates 0 and 1). The turntable's model with photos 5-7 moved has
+    two breaks, and step 10 maps the stretch between them; with one of them marked unplaced,
+    step 9 names the other only (from which step 10 still finds the stretch); with both,
+    neither step finds anything."""
+    view, pairs, inliers, p, _, _ = _moved_stretch_state(turntable, turntable_known)
+    scorer = ConflictScorer(repair_breaks=True)
+    both = scorer.breaks_left([view], pairs, inliers)
+    stretches = scorer.repair_stretches(view, pairs, inliers, p)
+    assert len(both) == 2 and stretches
+    row = {int(i): k for k, i in enumerate(view.image_ids.tolist())}
+    ids = dict(zip(view.names, view.image_ids.tolist(), strict=True))
+    gone = tuple(sorted((ids[both[0]["image1"]], ids[both[0]["image2"]])))
+    scorer._unplaced = {gone}
+    assert not scorer.placed(view, row[gone[0]], row[gone[1]])
+    assert scorer.breaks_left([view], pairs, inliers) == both[1:]
+    assert scorer.repair_stretches(view, pairs, inliers, p)
+    scorer._unplaced |= {tuple(sorted((ids[both[1]["image1"]], ids[both[1]["image2"]])))}
+    assert scorer.breaks_left([view], pairs, inliers) == []
+    assert scorer.repair_stretches(view, pairs, inliers, p) == []
 
 
 def test_the_scorer_trusts_the_names_of_a_rendered_capture_and_not_the_names_shuffled(

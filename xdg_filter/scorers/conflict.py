@@ -243,6 +243,12 @@ and took the mapping that carried them: session 28's version folded all 21 scene
 trusted those steps are skipped (the scores are those with ``sequence_breaks=0`` and
 ``break_inliers=None``) and the summary says so: 13 of the 21 are then repaired (the
 turntable and the street all, the duplicated boxes that the camera graph alone repairs).
+Where the names are partly in order (30 % shuffled: duplicates 0 and 1 trusted, 21 of 39),
+step 10 still kept doppelganger pairs between photos named out of their place as breaks, so
+steps 9 and 10 take a break only between two photos that their *other* neighbours by name
+place there (:meth:`ConflictScorer.placed`,
+:func:`~xdg_filter.scorers.splits.unplaced_neighbours`): all 22 breaks of step 9 on 19
+folded scenes in their order are placed; duplicates 0 at 30 % is then correct.
 
 No dense image x image array: edges, tree and conflicts live on the candidate pairs.
 """
@@ -280,6 +286,7 @@ from xdg_filter.scorers.splits import (
     sequence_sides,
     spectral_order,
     tree_side,
+    unplaced_neighbours,
 )
 
 KEEP_THRESHOLD = 0.8  # the pipeline's default tau: a round sets aside what it would remove
@@ -468,6 +475,9 @@ class ConflictScorer:
         # Whether this run's photos are named in an order of capture (:meth:`capture_order`):
         # steps 2, 4, 9 and 10 read that order, and where it is none they are skipped.
         self._in_order = True
+        # Image-id pairs of photos next to each other by name that their other neighbours do
+        # not place there (:func:`~xdg_filter.scorers.splits.unplaced_neighbours`): no break.
+        self._unplaced: set[tuple[int, int]] = set()
         self.note = (
             f"conflicting observations in one first reconstruction (Heinly et al. 2014): "
             f"splits whose conflict is >= {min_conflict:g}"
@@ -533,6 +543,7 @@ class ConflictScorer:
         self._bar = 0.0
         details["capture_order"] = self.capture_order(database, pairs, inliers)
         self._in_order = details["capture_order"]["trusted"]
+        self._unplaced = details["capture_order"].pop("unplaced")
         try:
             views, details["mappings"] = self._map_rounds(
                 database, images, pairs, inliers, first, p, details
@@ -540,7 +551,7 @@ class ConflictScorer:
             return self._last_steps(database, images, pairs, inliers, p, views, stamp, details)
         finally:
             self._bar = 0.0  # this run's: a later call starts without it, even after an error
-            self._in_order = True
+            self._in_order, self._unplaced = True, set()
 
     def _last_steps(self, database, images, pairs, inliers, p, views, stamp, details):
         """Steps 8-10 on the last round's models ``views``: updates ``p`` and ``details`` and
@@ -593,14 +604,15 @@ class ConflictScorer:
         row = {image_id: k for k, image_id in enumerate(ids)}
         edges = np.array([(row[a], row[b]) for _, a, b in pairs], dtype=np.int64)
         strength = [0 if (m := inliers.get(pid)) is None else len(m) for pid, _, _ in pairs]
-        held, tested, chance = capture_order_support(
-            [names.get(i, str(i)) for i in ids], edges, strength
-        )
+        named = [names.get(i, str(i)) for i in ids]
+        held, tested, chance = capture_order_support(named, edges, strength)
+        unplaced = unplaced_neighbours(named, edges, strength)
         return {
             "held": held,
             "pairs": tested,
             "chance": round(chance, 3),
             "trusted": capture_order_holds(held, tested, chance),
+            "unplaced": {(ids[a], ids[b]) for a, b in unplaced},
         }
 
     def _map_rounds(self, database, images, pairs, inliers, first, p, details):
@@ -1083,7 +1095,12 @@ class ConflictScorer:
         ]  # (NaN: too few inliers on 3D points to tell, no seam)
         strong = {k for k in place if len(inliers.get(place[k][0], ())) >= self.break_inliers}
         found: list[np.ndarray] = []
-        for b in (k for k in range(n) if k in strong and share[k] < self.break_share):
+        breaks = (
+            k
+            for k in range(n)
+            if k in strong and share[k] < self.break_share and self.placed(view, *place[k][1:])
+        )
+        for b in breaks:
             others = [k for k in seams if k != b]
             if not others:
                 continue
@@ -1094,6 +1111,16 @@ class ConflictScorer:
                 if 1 <= length < n / 2 and not any(np.array_equal(rows, f) for f in found):
                     found.append(rows)
         return found
+
+    def placed(self, view: ModelView, a: int, b: int) -> bool:
+        """Whether rows ``a`` and ``b`` of ``view``, two photos next to each other by name,
+        are each placed there by their other neighbour (this run's
+        :func:`~xdg_filter.scorers.splits.unplaced_neighbours`; every pair when not known):
+        only such a pair can be a break of steps 9 and 10. With 30 % of the names shuffled,
+        step 10 kept doppelganger pairs between photos named out of their place as breaks
+        and folded duplicates 0 and 1 (session 29)."""
+        i, j = int(view.image_ids[a]), int(view.image_ids[b])
+        return (min(i, j), max(i, j)) not in self._unplaced
 
     def breaks_left(self, views: list[ModelView], pairs, inliers) -> list[dict]:
         """Step 9: the breaks of the last mapping's models -- two photos taken one after the
@@ -1131,7 +1158,7 @@ class ConflictScorer:
             if share == share:  # (NaN: too few inliers on 3D points: not judged, no break)
                 carried += count * share
             strong = self.break_inliers is not None and count >= self.break_inliers
-            if strong and share < self.break_share:
+            if strong and share < self.break_share and self.placed(view, a, b):
                 found.append(
                     {
                         "image1": view.names[a],

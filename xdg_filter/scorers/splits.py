@@ -190,10 +190,19 @@ def capture_order_support(names, edges: np.ndarray, strength, top: int = 2):
     n = len(names)
     if n < 2:
         return 0, 0, 1.0
+    strongest = strongest_partners(n, edges, strength, top)
+    related = {(min(a, b), max(a, b)) for a in range(n) for b in strongest[a]}
+    order = capture_order(names).tolist()
+    held = sum(b in strongest[a] or a in strongest[b] for a, b in itertools.pairwise(order))
+    return held, n - 1, len(related) / (n * (n - 1) / 2)
+
+
+def strongest_partners(n: int, edges, strength, top: int = 2) -> list[set[int]]:
+    """Per node of ``n``, the partners of its ``top`` strongest pairs (``edges`` and their
+    ``strength``; ties at the ``top``-th count count)."""
     edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
-    strength = np.asarray(strength, dtype=np.float64)
     partners: list[list[tuple[float, int]]] = [[] for _ in range(n)]
-    for (a, b), s in zip(edges.tolist(), strength.tolist(), strict=True):
+    for (a, b), s in zip(edges.tolist(), np.asarray(strength, np.float64).tolist(), strict=True):
         if a != b:
             partners[a].append((s, b))
             partners[b].append((s, a))
@@ -202,10 +211,37 @@ def capture_order_support(names, edges: np.ndarray, strength, top: int = 2):
         counts = sorted((s for s, _ in found), reverse=True)
         least = counts[min(top, len(counts)) - 1] if counts else np.inf
         strongest.append({other for s, other in found if s >= least})
-    related = {(min(a, b), max(a, b)) for a in range(n) for b in strongest[a]}
+    return strongest
+
+
+def unplaced_neighbours(names, edges, strength, top: int = 2) -> set[tuple[int, int]]:
+    """The photos next to each other in the natural order of ``names`` (and the last and the
+    first, the order as a ring) of which one is not *placed* there by its other neighbour:
+    its pair with the photo on its other side is no strong pair of either (the ``top``
+    strongest, :func:`capture_order_support`). As node pairs (the lower first). A photo at
+    an end of the order has no other neighbour and is placed.
+
+    Where names are partly in order, a photo named out of its place sits between two
+    photos it has nothing to do with, and its pairs with both are chance pairs: a
+    doppelganger pair between two such neighbours is no break of the capture. Where they
+    are in order, both photos of every break measured are placed (session 29: the 22 breaks
+    of step 9 on 19 folded scenes)."""
+    n = len(names)
+    if n < 3:
+        return set()
+    strongest = strongest_partners(n, edges, strength, top)
     order = capture_order(names).tolist()
-    held = sum(b in strongest[a] or a in strongest[b] for a, b in itertools.pairwise(order))
-    return held, n - 1, len(related) / (n * (n - 1) / 2)
+    held = [
+        order[k + 1] in strongest[order[k]] or order[k] in strongest[order[k + 1]]
+        for k in range(n - 1)
+    ]
+    found = set()
+    for k in range(n - 1):  # the pair order[k], order[k + 1]
+        if not ((k == 0 or held[k - 1]) and (k == n - 2 or held[k + 1])):
+            found.add((min(order[k], order[k + 1]), max(order[k], order[k + 1])))
+    if not (held[n - 2] and held[0]):  # the ring's last and first
+        found.add((min(order[0], order[-1]), max(order[0], order[-1])))
+    return found
 
 
 def capture_order_holds(held: int, tested: int, chance: float, z: float = ORDER_Z) -> bool:
