@@ -596,8 +596,11 @@ class ConflictScorer:
         (``chance``, a share), and whether the order is trusted
         (:func:`~xdg_filter.scorers.splits.capture_order_holds`). Steps 2, 4, 9 and 10 read
         the capture order; where it is not trusted they are skipped (session 29: with the
-        names shuffled, step 10 kept doppelganger pairs as the ends of a stretch and folded
-        every one of eight repaired scenes)."""
+        names shuffled, step 10 kept doppelganger pairs as the ends of a stretch and session
+        28's version folded all 21 scenes measured so). And ``unplaced``: the image-id pairs
+        of photos next to each other by name that their other neighbours do not place there
+        (:func:`~xdg_filter.scorers.splits.unplaced_neighbours`; no break of steps 9 and 10,
+        :meth:`placed`), which :meth:`score_rounds` takes out of the record."""
         with ColmapDatabase.open(database, writable=False) as db:
             names = db.image_names()
         ids = sorted({int(i) for _, a, b in pairs for i in (a, b)})
@@ -848,13 +851,13 @@ class ConflictScorer:
         or the names are in no order of capture, :meth:`capture_order`): two photos taken one
         after the other (capture order) that match by at least ``break_inliers`` inliers but
         whose inliers the model carries less than ``break_share`` of (step 8's transfer) are a
-        *break*. Measured (session 23, every round's model of 20
-        scenes): all 53 such pairs were true pairs, at a fold's seam or at the boundary of a
-        stretch misplaced inside one side of it; no correct model had one. A stretch of the
-        capture order between two breaks inside one side of the taken splits (both breaks'
-        images and the stretch on that side, the stretch shorter than half the model) is
-        split from the rest of its side: its explained pairs across go, the breaks stay (step
-        5's rule), and step 5 no longer sees the breaks as contradicted inside a side."""
+        *break*. Measured (session 23, every round's model of 20 scenes): all 53 such pairs
+        were true pairs, at a fold's seam or at the boundary of a stretch misplaced inside one
+        side of it; no correct model had one. A stretch of the capture order between two
+        breaks inside one side of the taken splits (both breaks' images and the stretch on
+        that side, the stretch shorter than half the model) is split from the rest of its
+        side: its explained pairs across go, the breaks stay (step 5's rule), and step 5 no
+        longer sees the breaks as contradicted inside a side."""
         off = self.break_inliers is None or self.transfer_error is None or not self._in_order
         if off or not taken or view.names is None:
             return []
