@@ -259,10 +259,10 @@ def test_the_scorer_trusts_the_names_of_a_rendered_capture_and_not_the_names_shu
     few are, as by chance, and the order is not trusted."""
     inliers = _all_inliers(turntable.database_path)
     pairs = [(pid, *pair_id_to_image_pair(pid)) for pid in inliers if len(inliers[pid])]
-    record = ConflictScorer().capture_order(turntable.database_path, pairs, inliers)
+    record, _ = ConflictScorer().capture_order(turntable.database_path, pairs, inliers)
     assert record["trusted"] and record["held"] == record["pairs"] == 31
     shuffled = load_example("evaluate_dev_scenes").shuffle_names(turntable, 1, tmp_path)
-    record = ConflictScorer().capture_order(shuffled.database_path, pairs, inliers)
+    record, _ = ConflictScorer().capture_order(shuffled.database_path, pairs, inliers)
     assert not record["trusted"] and record["pairs"] == 31 and record["held"] < 16
 
 

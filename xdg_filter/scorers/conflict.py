@@ -278,15 +278,15 @@ from xdg_filter.scorers.splits import (
     candidate_sides,
     capture_order,
     capture_order_holds,
-    capture_order_support,
     closes_loop,
     conductance,
     maximum_spanning_tree,
+    name_neighbours,
     sequence_breaks,
     sequence_sides,
     spectral_order,
     tree_side,
-    unplaced_neighbours,
+    unplaced_along,
 )
 
 KEEP_THRESHOLD = 0.8  # the pipeline's default tau: a round sets aside what it would remove
@@ -541,9 +541,8 @@ class ConflictScorer:
             "refuted_splits": [],
         }
         self._bar = 0.0
-        details["capture_order"] = self.capture_order(database, pairs, inliers)
+        details["capture_order"], self._unplaced = self.capture_order(database, pairs, inliers)
         self._in_order = details["capture_order"]["trusted"]
-        self._unplaced = details["capture_order"].pop("unplaced")
         try:
             views, details["mappings"] = self._map_rounds(
                 database, images, pairs, inliers, first, p, details
@@ -588,8 +587,8 @@ class ConflictScorer:
         details["mapping_seconds"] = round(details["mapping_seconds"], 3)
         return p, details
 
-    def capture_order(self, database: Path, pairs, inliers) -> dict:
-        """Whether the photos of ``pairs`` are named in an order of capture
+    def capture_order(self, database: Path, pairs, inliers) -> tuple[dict, set]:
+        """Whether the photos of ``pairs`` are named in an order of capture, as a record
         (:func:`~xdg_filter.scorers.splits.capture_order_support`): of the photos next to
         each other in the natural order of their names, how many are one of the two strongest
         pairs of one of them (``held`` of ``pairs``), what an order of no meaning gets
@@ -597,26 +596,27 @@ class ConflictScorer:
         (:func:`~xdg_filter.scorers.splits.capture_order_holds`). Steps 2, 4, 9 and 10 read
         the capture order; where it is not trusted they are skipped (session 29: with the
         names shuffled, step 10 kept doppelganger pairs as the ends of a stretch and session
-        28's version folded all 21 scenes measured so). And ``unplaced``: the image-id pairs
-        of photos next to each other by name that their other neighbours do not place there
+        28's version folded all 21 scenes measured so). And the image-id pairs of photos next
+        to each other by name that their other neighbours do not place there
         (:func:`~xdg_filter.scorers.splits.unplaced_neighbours`; no break of steps 9 and 10,
-        :meth:`placed`), which :meth:`score_rounds` takes out of the record."""
+        :meth:`placed`). Both from one pass over the pairs."""
         with ColmapDatabase.open(database, writable=False) as db:
             names = db.image_names()
         ids = sorted({int(i) for _, a, b in pairs for i in (a, b)})
         row = {image_id: k for k, image_id in enumerate(ids)}
         edges = np.array([(row[a], row[b]) for _, a, b in pairs], dtype=np.int64)
         strength = [0 if (m := inliers.get(pid)) is None else len(m) for pid, _, _ in pairs]
-        named = [names.get(i, str(i)) for i in ids]
-        held, tested, chance = capture_order_support(named, edges, strength)
-        unplaced = unplaced_neighbours(named, edges, strength)
-        return {
+        order, strong, chance = name_neighbours(
+            [names.get(i, str(i)) for i in ids], edges, strength
+        )
+        held, tested = sum(strong), len(strong)
+        record = {
             "held": held,
             "pairs": tested,
             "chance": round(chance, 3),
             "trusted": capture_order_holds(held, tested, chance),
-            "unplaced": {(ids[a], ids[b]) for a, b in unplaced},
         }
+        return record, {(ids[a], ids[b]) for a, b in unplaced_along(order, strong)}
 
     def _map_rounds(self, database, images, pairs, inliers, first, p, details):
         """Steps 6-7's loop: map, score, set aside, map again; updates ``p`` and ``details``

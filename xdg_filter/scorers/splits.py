@@ -187,14 +187,23 @@ def capture_order_support(names, edges: np.ndarray, strength, top: int = 2):
     mostly with the photos taken just before and after it (``top`` 2: those two); in an order
     with nothing to do with the capture (photos named by a hash, a download id, a shuffle)
     two neighbours are such a pair by chance only."""
+    _, held, chance = name_neighbours(names, edges, strength, top)
+    return sum(held), len(held), chance
+
+
+def name_neighbours(names, edges, strength, top: int = 2) -> tuple[list[int], list[bool], float]:
+    """(the natural order of ``names`` as nodes; for the photos at places k and k + 1 of it,
+    whether their pair is among the ``top`` strongest pairs of one of the two; the share of
+    all pairs of two photos that are): what :func:`capture_order_support` counts and
+    :func:`unplaced_along` reads, from one pass over the pairs."""
     n = len(names)
+    order = capture_order(names).tolist()
     if n < 2:
-        return 0, 0, 1.0
+        return order, [], 1.0
     strongest = strongest_partners(n, edges, strength, top)
     related = {(min(a, b), max(a, b)) for a in range(n) for b in strongest[a]}
-    order = capture_order(names).tolist()
-    held = sum(b in strongest[a] or a in strongest[b] for a, b in itertools.pairwise(order))
-    return held, n - 1, len(related) / (n * (n - 1) / 2)
+    held = [b in strongest[a] or a in strongest[b] for a, b in itertools.pairwise(order)]
+    return order, held, len(related) / (n * (n - 1) / 2)
 
 
 def strongest_partners(n: int, edges, strength, top: int = 2) -> list[set[int]]:
@@ -226,15 +235,16 @@ def unplaced_neighbours(names, edges, strength, top: int = 2) -> set[tuple[int, 
     doppelganger pair between two such neighbours is no break of the capture. Where they
     are in order, both photos of every break measured are placed (session 29: the 22 breaks
     of step 9 on 19 folded scenes)."""
-    n = len(names)
+    order, held, _ = name_neighbours(names, edges, strength, top)
+    return unplaced_along(order, held)
+
+
+def unplaced_along(order: list[int], held: list[bool]) -> set[tuple[int, int]]:
+    """:func:`unplaced_neighbours` from :func:`name_neighbours`' order and its strong
+    neighbours."""
+    n = len(order)
     if n < 3:
         return set()
-    strongest = strongest_partners(n, edges, strength, top)
-    order = capture_order(names).tolist()
-    held = [
-        order[k + 1] in strongest[order[k]] or order[k] in strongest[order[k + 1]]
-        for k in range(n - 1)
-    ]
     found = set()
     for k in range(n - 1):  # the pair order[k], order[k + 1]
         if not ((k == 0 or held[k - 1]) and (k == n - 2 or held[k + 1])):
