@@ -181,3 +181,20 @@ def test_shuffled_names_give_each_image_anothers_name_with_its_truth_and_its_pic
     )
     assert names(dev.shuffle_names(demo_scene, 3, tmp_path).database_path) == after
     assert hashlib.sha256(demo_scene.database_path.read_bytes()).hexdigest() == digest
+
+
+def test_shuffled_names_refuse_a_scene_whose_database_names_an_image_without_truth(
+    dev, demo_scene, tmp_path
+):
+    """``--shuffle-names`` on a scene whose database holds an image its truth does not know
+    (a stale cache, a database from elsewhere) stops with the image's name and writes no
+    links, rather than renaming it to nothing."""
+    import dataclasses
+
+    missing = sorted(demo_scene.images)[3]
+    scene = dataclasses.replace(
+        demo_scene, images={n: t for n, t in demo_scene.images.items() if n != missing}
+    )
+    with pytest.raises(SystemExit, match=f"no truth for {missing}"):
+        dev.shuffle_names(scene, 1, tmp_path)
+    assert not list(tmp_path.rglob("images"))
