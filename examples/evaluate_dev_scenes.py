@@ -23,7 +23,12 @@ variant of each kind (N views instead of its default; the image size and focal l
 the table's or the street ground's texture contrast C, 1 by default, 0 for the symmetric kind;
 P unique patches on the near-symmetric box instead of 1; ``--conflict-only`` leaves the geometric
 scorer out): scenes the settings were never chosen on,
-e.g. a 64-view turntable like a real all-round capture. Each is cached under its own name.
+e.g. a 64-view turntable like a real all-round capture. ``--fine-detail K`` (the tabletop kinds)
+adds K finer octaves to every texture and lets SIFT keep 8192 features (COLMAP's default): with
+``--image-scale 3`` its pairs have as many inliers as photos at 1600 px give (measured: the
+strongest tenth 3,500 or more, against 270-420 in the default scenes; the real fountain's
+5,600), the cameras and the coarser texture as at the seed without it. Each is cached under
+its own name.
 
 ``--leave-out NAME`` (repeatable) drops those images from a copy of each scene's database (as
 if never photographed; the cache is untouched): what a scene is without its hardest views.
@@ -119,6 +124,7 @@ class Variant:
     image_scale: float = 1.0  # width, height and focal length times this
     context_contrast: float | None = None  # the table's (objects) or ground's (street)
     unique_patches: int = 1  # the symmetric kind's
+    fine_detail: int = 0  # the tabletop kinds': finer texture octaves, SIFT's 8192 features
 
     def name(self, kind: str, seed: int) -> str:
         """The cache folder: ``kind_seed`` for the defaults, with the variant after."""
@@ -131,6 +137,8 @@ class Variant:
             name += f"_contrast{self.context_contrast:g}"
         if self.unique_patches != 1 and kind == "symmetric":
             name += f"_patches{self.unique_patches}"
+        if self.fine_detail and kind != "street":
+            name += f"_fine{self.fine_detail}"
         return name
 
     def options(self, kind: str, seed: int):
@@ -147,6 +155,9 @@ class Variant:
             changes[field] = self.context_contrast
         if self.unique_patches != 1 and kind == "symmetric":
             changes["unique_patches"] = self.unique_patches
+        if self.fine_detail and kind != "street":
+            changes["fine_detail"] = self.fine_detail
+            changes["max_features"] = 8192  # COLMAP's own default
         return dataclasses.replace(base, **changes)
 
 
@@ -447,6 +458,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--patches", type=int, default=1, help="the symmetric kind's unique patches (1 to 40)"
     )
+    parser.add_argument(
+        "--fine-detail",
+        type=int,
+        default=0,
+        metavar="K",
+        help="the tabletop kinds: K octaves of finer texture (0 to 3) and SIFT's 8192 features, "
+        "with --image-scale: as many inliers as photos at 1600 px give",
+    )
     add_conflict_setting(parser, "; with --sensitivity, the base of every cell")
     parser.add_argument(
         "--vary",
@@ -469,8 +488,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--patches: from 1 to 40")
     if args.patches != 1 and "symmetric" not in (args.scene or KINDS):
         parser.error("--patches: only the symmetric kind carries patches (add --scene symmetric)")
+    if not 0 <= args.fine_detail <= 3:
+        parser.error("--fine-detail: from 0 to 3")
+    if args.fine_detail and args.scene and set(args.scene) == {"street"}:
+        parser.error("--fine-detail: only the tabletop kinds (turntable, duplicates, symmetric)")
     settings = conflict_settings(parser, args.conflict_setting)
-    variant = Variant(args.views, args.image_scale, args.context_contrast, args.patches)
+    variant = Variant(
+        args.views, args.image_scale, args.context_contrast, args.patches, args.fine_detail
+    )
     pycolmap.logging.minloglevel = 2
     rows = []
     with tempfile.TemporaryDirectory(prefix="xdg-dev-scenes-") as scratch:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+import sqlite3
 
 import numpy as np
 import pytest
@@ -120,3 +121,61 @@ def _on_faces(scene):
     return [
         (q, next(f for f in faces if np.allclose(f.normal, q.normal))) for q in scene.quads[5:-1]
     ]
+
+
+def test_finer_detail_adds_fine_texture_and_leaves_the_rest_of_the_scene_as_it_was():
+    """``fine_detail`` (the evaluation's ``--fine-detail``, for renders as large as a photo):
+    the cameras and each texture's coarser octaves are the seed's as without it (the finer
+    ones come from a generator of their own), each texture has twice the resolution per
+    octave and more of its variation at the finest scale."""
+    base = make_object_scene(ObjectSceneOptions(kind="duplicates", seed=5, **SMALL))
+    fine = make_object_scene(
+        ObjectSceneOptions(kind="duplicates", seed=5, fine_detail=2, max_features=8192, **SMALL)
+    )
+    for a, b in zip(base.cameras, fine.cameras, strict=True):
+        np.testing.assert_array_equal(a.R, b.R)
+        np.testing.assert_array_equal(a.t, b.t)
+    assert len(base.textures) == len(fine.textures)
+    for coarse, detailed in zip(base.textures, fine.textures, strict=True):
+        assert detailed.shape == (4 * coarse.shape[0], 4 * coarse.shape[1])
+        shrunk = detailed.reshape(coarse.shape[0], 4, coarse.shape[1], 4).mean(axis=(1, 3))
+        # the same coarse look: 6 of its 8 octaves of equal weight, about sqrt(6 / 8) = 0.87
+        assert np.corrcoef(shrunk.ravel(), coarse.ravel())[0, 1] > 0.75
+
+        def finest(texture, step):  # the variation between neighbours `step` texels apart
+            return float(np.abs(np.diff(texture[::step, ::step], axis=1)).mean())
+
+        assert finest(detailed, 1) > 2 * finest(coarse, 1) / 4  # per world unit: finer grain
+    again = make_object_scene(ObjectSceneOptions(kind="duplicates", seed=5, fine_detail=2, **SMALL))
+    for a, b in zip(fine.textures, again.textures, strict=True):
+        np.testing.assert_array_equal(a, b)  # deterministic given the seed
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"fine_detail": 4}, "fine_detail must be from 0 to 3"),
+        ({"fine_detail": -1}, "fine_detail must be from 0 to 3"),
+        ({"max_features": 0}, "max_features must be >= 1"),
+    ],
+)
+def test_finer_detail_or_features_out_of_range_are_refused(change, message):
+    with pytest.raises(ValueError, match=message):
+        ObjectSceneOptions(kind="turntable", **change)
+
+
+def test_the_scene_sets_how_many_features_sift_keeps_per_image(tmp_path):
+    """``max_features`` reaches the feature extraction (COLMAP's SIFT): with 60, no image of
+    a real render holds twice that (SIFT keeps a feature's other orientations past the
+    limit: 71-91 measured); with the default 4096, each holds more."""
+    small = dict(SMALL, num_images=4)
+    few = build_demo(
+        tmp_path / "few", ObjectSceneOptions(kind="turntable", max_features=60, **small)
+    )
+    many = build_demo(tmp_path / "many", ObjectSceneOptions(kind="turntable", **small))
+    counts = {}
+    for name, demo in (("few", few), ("many", many)):
+        with sqlite3.connect(demo.database_path) as connection:
+            counts[name] = [row[0] for row in connection.execute("SELECT rows FROM keypoints")]
+    assert len(counts["few"]) == len(counts["many"]) == 4
+    assert max(counts["few"]) < 2 * 60 < min(counts["many"]), counts

@@ -198,3 +198,25 @@ def test_shuffled_names_refuse_a_scene_whose_database_names_an_image_without_tru
     with pytest.raises(SystemExit, match=f"no truth for {missing}"):
         dev.shuffle_names(scene, 1, tmp_path)
     assert not list(tmp_path.rglob("images"))
+
+
+def test_finer_detail_is_a_variant_of_the_tabletop_kinds_only(dev, tmp_path, capsys):
+    """``--fine-detail K``: the tabletop kinds rendered with K finer octaves of texture and
+    SIFT's 8192 features (COLMAP's default), cached under their own name; the street has no
+    such variant, and K past 3 or below 0 is a usage error before anything is rendered."""
+    variant = dev.Variant(image_scale=3.0, fine_detail=2)
+    assert variant.name("duplicates", 4) == "duplicates_4_scale3_fine2"
+    options = variant.options("duplicates", 4)
+    assert (options.fine_detail, options.max_features, options.width) == (2, 8192, 1200)
+    assert dev.Variant().options("duplicates", 4).max_features == 4096
+    assert variant.name("street", 4) == "street_4_scale3"
+    cache = tmp_path / "cache"
+    for argv, message in (
+        (["--scene", "street", "--fine-detail", "1"], "only the tabletop kinds"),
+        (["--scene", "turntable", "--fine-detail", "4"], "--fine-detail: from 0 to 3"),
+        (["--scene", "turntable", "--fine-detail", "-1"], "--fine-detail: from 0 to 3"),
+    ):
+        with pytest.raises(SystemExit) as stop:
+            dev.main([*argv, "--cache", str(cache)])
+        assert stop.value.code == 2 and message in capsys.readouterr().err
+    assert not cache.exists()

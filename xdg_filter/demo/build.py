@@ -132,7 +132,7 @@ def extract_and_match(scene: Scene, database_path: Path, image_path: Path, timin
     # SIFT on the CPU uses one thread per image, so this costs ~2.5 s on 24 images.
     extraction.num_threads = 1
     extraction.max_image_size = max(scene.options.width, scene.options.height)
-    extraction.sift.max_num_features = 4096
+    extraction.sift.max_num_features = getattr(scene.options, "max_features", 4096)
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = 0  # -1 (the default) seeds from the clock
     pycolmap.set_random_seed(0)

@@ -63,6 +63,15 @@ class ObjectSceneOptions:
     # each further one lands on a face and a place drawn from the seed, so a near-symmetric
     # object can differ from its half turn in many small places, as a real one does.
     unique_patches: int = 1
+    # Octaves of texture finer than the default's finest (1/16 unit), each half the last
+    # one's size, with the textures' resolution doubled for each (the patches' stay as
+    # they are; the finer octaves come from a generator of their own, so the cameras and
+    # the coarser texture are the seed's as without them), and SIFT's most features per
+    # image: rendered larger (``width``, ``height`` and ``focal_length`` scaled), a scene
+    # then gives many more features and inliers, as photos at 1600 px do (a real pair has
+    # up to thousands of inliers; the default scenes' a few hundred).
+    fine_detail: int = 0
+    max_features: int = 4096
 
     def __post_init__(self):
         if self.kind not in OBJECT_KINDS:
@@ -71,6 +80,10 @@ class ObjectSceneOptions:
             raise ValueError(f"unique_patches must be >= 1, got {self.unique_patches}")
         if self.unique_patches > 1 and self.kind != "symmetric":
             raise ValueError("unique_patches: only the symmetric kind carries patches")
+        if not 0 <= self.fine_detail <= 3:
+            raise ValueError(f"fine_detail must be from 0 to 3, got {self.fine_detail}")
+        if self.max_features < 1:
+            raise ValueError(f"max_features must be >= 1, got {self.max_features}")
         if self.table_contrast is None:
             contrast = 0.0 if self.kind == "symmetric" else 1.0
             object.__setattr__(self, "table_contrast", contrast)
@@ -132,8 +145,11 @@ def make_object_scene(options: ObjectSceneOptions | None = None) -> Scene:
     sx, sy, sz = opt.box_size
     textures: list[np.ndarray] = []
 
+    fine = np.random.default_rng([opt.seed, 2])  # the finer octaves': the rest stays the same
+
     def texture(extent, px_per_unit=200, contrast=1.0) -> int:
-        textures.append(noise_texture(rng, extent, px_per_unit, contrast))
+        resolution = px_per_unit * 2**opt.fine_detail
+        textures.append(noise_texture(rng, extent, resolution, contrast, opt.fine_detail, fine))
         return len(textures) - 1
 
     def plain(value=0.55) -> int:

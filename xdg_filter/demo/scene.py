@@ -199,18 +199,27 @@ def _as_remap_rows(values: np.ndarray, row_length: int = 1024) -> np.ndarray:
 
 
 def noise_texture(
-    rng: np.random.Generator, extent: tuple[float, float], px_per_unit: float, contrast: float
+    rng: np.random.Generator,
+    extent: tuple[float, float],
+    px_per_unit: float,
+    contrast: float,
+    fine: int = 0,
+    fine_rng: np.random.Generator | None = None,
 ) -> np.ndarray:
     """Multi-scale value noise in [0, 1] over a surface of ``extent`` (u, v) world units.
 
     Octaves are set in world units (blobs from 1/16 to 2 units across), so a wall and a facade
-    seen from the same distance give SIFT blobs of the same sizes.
+    seen from the same distance give SIFT blobs of the same sizes. ``fine`` more octaves, each
+    half the last one's size, are drawn from ``fine_rng`` (``rng`` when None) after those;
+    ``px_per_unit`` must then resolve them.
     """
     width, height = (max(8, int(e * px_per_unit)) for e in extent)
     texture = np.zeros((height, width), dtype=np.float32)
-    for blob in (2.0, 1.0, 0.5, 0.25, 0.125, 0.0625):
+    blobs = [(blob, rng) for blob in (2.0, 1.0, 0.5, 0.25, 0.125, 0.0625)]
+    blobs += [(0.0625 / 2**k, fine_rng or rng) for k in range(1, fine + 1)]
+    for blob, draw in blobs:
         cells = [max(2, int(round(e / blob)) + 1) for e in extent]
-        grid = rng.standard_normal((cells[1], cells[0])).astype(np.float32)
+        grid = draw.standard_normal((cells[1], cells[0])).astype(np.float32)
         texture += cv2.resize(grid, (width, height), interpolation=cv2.INTER_CUBIC)
     texture = (texture - texture.mean()) / (texture.std() + 1e-6)
     return np.clip(0.5 + 0.2 * contrast * texture, 0.0, 1.0)
