@@ -1880,6 +1880,8 @@ def test_a_mapping_without_the_pairs_that_hold_the_stretch_is_taken_when_it_carr
     assert taken["carried"] > record["carried_before"]
     assert taken["carried"] == max(a["carried"] for a in record["attempts"])
     _, cut, ends = stretch_cut(view, np.sort(moved), pairs)
+    was, now, cut_inliers = taken["cut_carried"]  # of the pairs it cut: it carries less
+    assert cut_inliers > 0 and now < was
     if taken["images"][2] == len(moved):  # the moved stretch itself (another may do as well)
         assert taken["ends_kept"] == len(ends) == 2  # both ends are breaks: both stay
         assert all(p[pid] == 0.0 for pid in cut) and all(p[pid] == 1.0 for pid in ends)
@@ -2111,6 +2113,48 @@ def test_an_attempt_is_taken_only_carrying_more_with_no_more_breaks_models_or_fe
     after, taken
 ):
     assert repairs((2, 1, 40, 8000.0), after) is taken
+
+
+@pytest.mark.parametrize(
+    "cut_carried, taken",
+    [
+        ((0.0, 0.0, 0), True),  # nothing cut
+        ((5951.0, 1264.0, 7367), True),  # duplicates 8: the stretch put right carries less of them
+        ((390.0, 448.0, 834), True),  # duplicates 53: a little more (0.07 of them)
+        ((100.0, 600.0, 1000), True),  # half of them more: the most
+        ((100.0, 601.0, 1000), False),
+        ((4779.0, 164442.0, 169806), False),  # duplicates 200 at 1600-px inliers: folded
+    ],
+)
+def test_an_attempt_is_taken_only_carrying_at_most_half_of_what_it_cut_more(cut_carried, taken):
+    """Step 10 takes no mapping that explains the pairs it cut much more than the model
+    before (``CUT_RETURN``, half their inliers): those include the doppelganger pairs the
+    rounds removed, and a mapping that carries them has put the stretch where they hold it
+    (session 30: measured on the scenes named)."""
+    assert repairs((2, 1, 40, 8000.0), (0, 1, 40, 9000.0), 70.0, cut_carried) is taken
+
+
+def test_the_inliers_a_model_carries_of_some_pairs(turntable, turntable_known):
+    """``ConflictScorer.pairs_carried``: the correct turntable model carries most of its
+    true pairs' inliers and few of its doppelganger pairs'; with the photos 5-7 moved to
+    their twin's place, it carries more of the doppelganger pairs (those that hold the moved
+    photos there). Nothing without the transfer, or of no pair."""
+    view, pairs, inliers, _, _, _ = _moved_stretch_state(turntable, turntable_known)
+    correct = ModelView.from_reconstruction(turntable_known)
+    doppelgangers = set(turntable.doppelganger_pair_ids)
+    true_pairs = {pid for pid, _, _ in pairs} - doppelgangers
+    scorer = ConflictScorer()
+
+    def total(wanted):
+        return sum(len(inliers.get(pid, ())) for pid in wanted)
+
+    assert scorer.pairs_carried([correct], pairs, inliers, true_pairs) > 0.8 * total(true_pairs)
+    few = scorer.pairs_carried([correct], pairs, inliers, doppelgangers)
+    assert few < 0.2 * total(doppelgangers)  # (11 %: some of their inliers are true)
+    assert scorer.pairs_carried([view], pairs, inliers, doppelgangers) > few + 100
+    assert scorer.pairs_carried([correct], pairs, inliers, set()) == 0.0
+    off = ConflictScorer(transfer_error=None)
+    assert off.pairs_carried([correct], pairs, inliers, true_pairs) == 0.0
 
 
 def test_step_10_refuses_a_database_another_process_wrote_to_meanwhile(

@@ -209,8 +209,10 @@ What it reads: the candidates' verified inliers, and one pycolmap incremental ma
     other (:meth:`ConflictScorer.consecutive_carried`) is taken if they carry more than
     the last model -- by more than one break's worth, ``break_inliers`` x (1 -
     ``break_share``), 70 at the defaults (:meth:`ConflictScorer.repair_margin`, session
-    28) -- leave no more breaks, in no more models, registering no fewer images
-    (:func:`repairs`); its cut pairs get p = 0, its end pairs p = 1. While the models
+    28) -- leave no more breaks, in no more models, registering no fewer images, and carry
+    of the pairs it cut no more than half their inliers more than the last model did
+    (``CUT_RETURN``, session 30: a mapping that explains them put the stretch on the other
+    copy; :func:`repairs`); its cut pairs get p = 0, its end pairs p = 1. While the models
     taken still leave breaks, a round more starts from them (its stretches end at the
     pairs cut before too), all rounds together within ``max_retries`` attempts
     (:meth:`ConflictScorer.repair_rounds`, session 28): where two stretches are folded
@@ -295,6 +297,10 @@ BREAK_INLIERS = 100  # step 4: inliers of two photos taken one after the other t
 # Step 10: a pair of photos taken one after the other that the model carries less of than this
 # ends a stretch beside a break (the default of ``seam_share``).
 SEAM_SHARE = 0.7
+# Step 10: an attempt's mapping may carry at most this share of the inliers of the pairs it
+# cut more than the model before did (a rule, like the capture order's majority: measured, at
+# most 0.07 more where it put a stretch right, 0.94 more where it folded; see ``repairs``).
+CUT_RETURN = 0.5
 MIN_ERROR = 1e-3  # a standard error below this (pairs that all agree) counts as this
 
 
@@ -956,7 +962,8 @@ class ConflictScorer:
         attempt whose models carry the most of the inliers of photos taken one after the
         other (:meth:`consecutive_carried`) is taken if they carry more than the last model by
         more than :meth:`repair_margin`, leave no more breaks (``details["breaks_left"]``,
-        step 9), in no more models, registering no fewer images (:func:`repairs`): its cut
+        step 9), in no more models, registering no fewer images, carrying of the pairs it
+        cut at most half their inliers more than the last model (:func:`repairs`): its cut
         pairs get p = 0, its end pairs p = 1 (updates ``p`` in place). ``carried``: what
         ``views`` carry, when known (the round before's measure of them; else measured here).
         Returns (None when no attempt is taken, else the models taken with their breaks and
@@ -999,6 +1006,11 @@ class ConflictScorer:
                 after = [ModelView.from_reconstruction(m) for m in models]
                 left, carried = self.breaks_and_carried(after, pairs, inliers, 1)
                 shape = (len(left), len(after), sum(v.num_images for v in after), carried)
+                returned = (  # of the cut pairs' inliers: carried before, after, in all
+                    self.pairs_carried(views, pairs, inliers, cut),
+                    self.pairs_carried(after, pairs, inliers, cut),
+                    sum(len(inliers.get(pid, ())) for pid in cut),
+                )
                 record.append(
                     {
                         "images": [names[0], names[-1], len(names)],
@@ -1008,9 +1020,12 @@ class ConflictScorer:
                         "models": shape[1],
                         "registered": shape[2],
                         "carried": round(shape[3], 1),
+                        "cut_carried": [round(returned[0], 1), round(returned[1], 1), returned[2]],
                     }
                 )
-                if repairs(before, shape, margin) and (best is None or shape[3] > best[3][2]):
+                if repairs(before, shape, margin, returned) and (
+                    best is None or shape[3] > best[3][2]
+                ):
                     best = (number, cut, ends, (after, left, shape[3]))
         done = {
             "carried_before": round(before[3], 1),
@@ -1124,6 +1139,28 @@ class ConflictScorer:
         and folded duplicates 0 and 1 (session 29)."""
         i, j = int(view.image_ids[a]), int(view.image_ids[b])
         return (min(i, j), max(i, j)) not in self._unplaced
+
+    def pairs_carried(self, views: list[ModelView], pairs, inliers, wanted) -> float:
+        """The inliers of the candidate pairs ``wanted`` (pair ids) that ``views`` carry:
+        step 8's transfer, each pair's inliers times its share, over the pairs with both
+        images in one model (none where too few are on 3D points, or the rule is off)."""
+        if self.transfer_error is None or not wanted:
+            return 0.0
+        total = 0.0
+        for view in views:
+            inside = [x for x in pairs_inside(view, pairs) if x[0] in wanted]
+            if not inside:
+                continue
+            shares = transferred_shares(
+                view,
+                np.array([(a, b) for _, a, b in inside], dtype=np.int64),
+                [inliers.get(pid) for pid, _, _ in inside],
+                self.transfer_error,
+            )
+            for (pid, _, _), share in zip(inside, shares.tolist(), strict=True):
+                if share == share:  # (NaN: too few on 3D points to tell)
+                    total += len(inliers.get(pid, ())) * share
+        return total
 
     def breaks_left(self, views: list[ModelView], pairs, inliers) -> list[dict]:
         """Step 9: the breaks of the last mapping's models -- two photos taken one after the
@@ -1568,18 +1605,36 @@ def stretch_cut(view: ModelView, stretch: np.ndarray, pairs) -> tuple[list, set,
 
 
 def repairs(
-    before: tuple[int, int, int, float], after: tuple[int, int, int, float], margin: float = 0.0
+    before: tuple[int, int, int, float],
+    after: tuple[int, int, int, float],
+    margin: float = 0.0,
+    cut_carried: tuple[float, float, int] = (0.0, 0.0, 0),
 ) -> bool:
     """Whether step 10 can take an attempt: (breaks left, models, images registered, inliers
     of consecutive photos carried) after it against before -- more carried, by more than
     ``margin`` (:meth:`ConflictScorer.repair_margin`), no more breaks, in no more models,
     registering no fewer images (a stretch cut off into a model of its own, or left
-    unregistered, is no repair)."""
+    unregistered, is no repair) -- and, of the inliers of the pairs it cut (``cut_carried``:
+    what the model before carries of them, what its mapping carries, their inliers in all),
+    carrying no more than half of them more than the model before (:data:`CUT_RETURN`).
+
+    The cut pairs are every pair between the stretch and the rest of its model, the
+    doppelganger pairs the rounds removed too. A mapping that puts the stretch right leaves
+    the doppelganger pairs among them unexplained: on every scene where step 10 took a
+    mapping at the default inliers it carries less of them, or at most 0.07 of them more
+    (duplicates 53, a stretch of one photo). One that explains most of them has put the
+    stretch where they hold it, on the other copy: at the inliers of photos at 1600 px
+    (session 30) such a mapping carried 0.94-0.95 of them more, and more inliers of
+    consecutive photos by far more than the margin, through a pair where the photos turn
+    from one box to the other that passed for a break, and folded duplicates 200, 202 and
+    204 that the rounds had left correct."""
+    was, now, total = cut_carried
     return (
         after[3] > before[3] + max(margin, 0.0)
         and after[0] <= before[0]
         and after[1] <= before[1]
         and after[2] >= before[2]
+        and now - was <= CUT_RETURN * total
     )
 
 
