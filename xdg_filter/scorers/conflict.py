@@ -298,8 +298,8 @@ BREAK_INLIERS = 100  # step 4: inliers of two photos taken one after the other t
 # ends a stretch beside a break (the default of ``seam_share``).
 SEAM_SHARE = 0.7
 # Step 10: an attempt's mapping may carry at most this share of the inliers of the pairs it
-# cut more than the model before did (a rule, like the capture order's majority: measured, at
-# most 0.07 more where it put a stretch right, 0.94 more where it folded; see ``repairs``).
+# cut more than the model before did (a rule, like the capture order's majority: measured on
+# seven scenes, at most 0.07 more where it put a stretch right; 0.94 more where it folded).
 CUT_RETURN = 0.5
 MIN_ERROR = 1e-3  # a standard error below this (pairs that all agree) counts as this
 
@@ -1620,9 +1620,10 @@ def repairs(
 
     The cut pairs are every pair between the stretch and the rest of its model, the
     doppelganger pairs the rounds removed too. A mapping that puts the stretch right leaves
-    the doppelganger pairs among them unexplained: on every scene where step 10 took a
-    mapping at the default inliers it carries less of them, or at most 0.07 of them more
-    (duplicates 53, a stretch of one photo). One that explains most of them has put the
+    the doppelganger pairs among them unexplained: where step 10 took one at the default
+    inliers (measured on duplicates 8, 20, 53, 80, 91 and 111 and the plain-table box 12)
+    it carries less of them, or at most 0.07 of them more (53, a stretch of one photo), and
+    none of the 31 scenes where it takes one is refused. One that explains most of them has put the
     stretch where they hold it, on the other copy: at the inliers of photos at 1600 px
     (session 30) such a mapping carried 0.94-0.95 of them more, and more inliers of
     consecutive photos by far more than the margin, through a pair where the photos turn
