@@ -1142,25 +1142,13 @@ class ConflictScorer:
 
     def pairs_carried(self, views: list[ModelView], pairs, inliers, wanted) -> float:
         """The inliers of the candidate pairs ``wanted`` (pair ids) that ``views`` carry:
-        step 8's transfer, each pair's inliers times its share, over the pairs with both
-        images in one model (none where too few are on 3D points, or the rule is off)."""
+        step 8's transfer (:meth:`contradicted`), each pair's inliers times its share, over
+        the pairs with both images in one model (none where too few are on 3D points, or the
+        rule is off)."""
         if self.transfer_error is None or not wanted:
             return 0.0
-        total = 0.0
-        for view in views:
-            inside = [x for x in pairs_inside(view, pairs) if x[0] in wanted]
-            if not inside:
-                continue
-            shares = transferred_shares(
-                view,
-                np.array([(a, b) for _, a, b in inside], dtype=np.int64),
-                [inliers.get(pid) for pid, _, _ in inside],
-                self.transfer_error,
-            )
-            for (pid, _, _), share in zip(inside, shares.tolist(), strict=True):
-                if share == share:  # (NaN: too few on 3D points to tell)
-                    total += len(inliers.get(pid, ())) * share
-        return total
+        shares = self.contradicted(views, [x for x in pairs if x[0] in wanted], inliers)
+        return float(sum(len(inliers.get(pid, ())) * share for pid, share in shares.items()))
 
     def breaks_left(self, views: list[ModelView], pairs, inliers) -> list[dict]:
         """Step 9: the breaks of the last mapping's models -- two photos taken one after the
